@@ -1,0 +1,61 @@
+"""Deterministic artifact I/O: ``.npz`` with fixed zip timestamps, JSON, read-only arrays."""
+
+from __future__ import annotations
+
+import io
+import json
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+_EPOCH = (1980, 1, 1, 0, 0, 0)
+
+
+def save_npz(path: str | Path, arrays: dict[str, np.ndarray], compress: bool = False) -> None:
+    """Write arrays as an ``.npz`` whose bytes depend only on the arrays (sorted keys,
+    fixed timestamps), so that equal outputs give byte-identical files."""
+    path = Path(path)
+    mode = zipfile.ZIP_DEFLATED if compress else zipfile.ZIP_STORED
+    with zipfile.ZipFile(path, "w", compression=mode) as zf:
+        for key in sorted(arrays):
+            buf = io.BytesIO()
+            np.lib.format.write_array(buf, np.ascontiguousarray(arrays[key]), allow_pickle=False)
+            info = zipfile.ZipInfo(f"{key}.npy", date_time=_EPOCH)
+            info.compress_type = mode
+            info.external_attr = 0o644 << 16
+            zf.writestr(info, buf.getvalue())
+
+
+def load_npz(path: str | Path) -> dict[str, np.ndarray]:
+    """Load every array of an ``.npz`` (no pickles); returned arrays are read-only."""
+    out = {}
+    with np.load(path, allow_pickle=False) as data:
+        for key in data.files:
+            arr = data[key]
+            arr.flags.writeable = False
+            out[key] = arr
+    return out
+
+
+def write_json(path: str | Path, obj) -> None:
+    Path(path).write_text(json.dumps(obj, indent=2, sort_keys=True, default=_json_default) + "\n")
+
+
+def read_json(path: str | Path):
+    return json.loads(Path(path).read_text())
+
+
+def _json_default(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def canonical_json(obj) -> str:
+    """Key-order-independent JSON used for cache keys."""
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), default=_json_default)

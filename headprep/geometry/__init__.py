@@ -1,0 +1,1 @@
+"""Pure geometry functions (cameras, frames, barycentrics, closest points, winding numbers)."""

@@ -1,0 +1,7 @@
+"""Stage `landmarks` (being built)."""
+
+from headprep.stages.base import StageConfig
+
+
+class Config(StageConfig):
+    """landmarks settings."""
