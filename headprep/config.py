@@ -35,12 +35,16 @@ class FlameConfig(StageConfig):
     """Which FLAME model to use."""
 
     source: Literal["standin", "files"] = Field(
-        "standin", description="'files' reads the real FLAME files from `dir`; 'standin' builds "
-        "the seeded FLAME-format stand-in (tests, demo)")
+        "standin",
+        description="'files' reads the real FLAME files from `dir`; 'standin' builds "
+        "the seeded FLAME-format stand-in (tests, demo)",
+    )
     dir: str | None = Field(None, description="folder of the FLAME files (else $HEADPREP_FLAME_DIR)")
     model_file: str = Field("generic_model.pkl", description="FLAME 2020 generic_model.pkl or flame2023.pkl")
-    embedding_file: str = Field("flame_static_embedding_68.pkl",
-                                description="TF_FLAME 68-point static embedding or DECA landmark_embedding.npy")
+    embedding_file: str = Field(
+        "flame_static_embedding_68.pkl",
+        description="TF_FLAME 68-point static embedding or DECA landmark_embedding.npy",
+    )
     masks_file: str = Field("FLAME_masks.pkl", description="region masks (optional but recommended)")
     standin_seed: int = Field(0, description="seed of the stand-in model")
 
@@ -85,7 +89,9 @@ def parse_override(text: str) -> tuple[list[str], object]:
     return key.strip().replace("-", "_").split("."), value
 
 
-def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()) -> PipelineConfig:
+def load_config(
+    path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()
+) -> PipelineConfig:
     """Read a TOML preset (or the defaults) and apply ``--set`` overrides."""
     data: dict = {}
     if path is not None:
@@ -110,8 +116,11 @@ def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str
         unknown = [".".join(str(p) for p in e["loc"]) for e in exc.errors() if e["type"] == "extra_forbidden"]
         if unknown:
             valid = ", ".join(_valid_keys(PipelineConfig))
-            raise ConfigError("E401", f"unknown config key(s): {', '.join(unknown)} (in {path or '--set'})",
-                              f"valid keys: {valid}") from exc
+            raise ConfigError(
+                "E401",
+                f"unknown config key(s): {', '.join(unknown)} (in {path or '--set'})",
+                f"valid keys: {valid}",
+            ) from exc
         msgs = "; ".join(f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in exc.errors())
         raise ConfigError("E402", f"bad config value(s): {msgs}", "see 'headprep config show'") from exc
 

@@ -179,7 +179,9 @@ def load_scan(
     if faces.min() < 0 or faces.max() >= len(vertices):
         raise _err("E105", sid, path, f"faces index past the {len(vertices)} vertices", hint)
     area = np.linalg.norm(
-        np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]], vertices[faces[:, 2]] - vertices[faces[:, 0]]),
+        np.cross(
+            vertices[faces[:, 1]] - vertices[faces[:, 0]], vertices[faces[:, 2]] - vertices[faces[:, 0]]
+        ),
         axis=1,
     )
     if not (area > 0).any():
@@ -210,9 +212,13 @@ def _precheck_obj(path: Path, sid: str) -> None:
                 for p in parts:
                     idx = int(p.split(b"/")[0]) if p.split(b"/")[0].lstrip(b"-").isdigit() else 0
                     if idx == 0 or idx > n_vertices or -idx > n_vertices:
-                        raise _err("E105" if idx else "E103", sid, path,
-                                   f"face refers to vertex {idx} of {n_vertices}",
-                                   "the OBJ is truncated or corrupt; re-export it")
+                        raise _err(
+                            "E105" if idx else "E103",
+                            sid,
+                            path,
+                            f"face refers to vertex {idx} of {n_vertices}",
+                            "the OBJ is truncated or corrupt; re-export it",
+                        )
     if not last_ok:
         raise _err("E103", sid, path, "OBJ ends in a partial line (truncated)", "re-export the scan")
 

@@ -72,8 +72,11 @@ class FlameModel:
         ]
         for ok, what in checks:
             if not ok:
-                raise FlameFileError("E503", f"FLAME model {self.name!r}: bad shape, expected {what}",
-                                     "check the FLAME files (see README, 'FLAME files')")
+                raise FlameFileError(
+                    "E503",
+                    f"FLAME model {self.name!r}: bad shape, expected {what}",
+                    "check the FLAME files (see README, 'FLAME files')",
+                )
 
     @property
     def n_vertices(self) -> int:
@@ -138,8 +141,12 @@ class FlameLayer(torch.nn.Module):
     def __init__(self, model: FlameModel, n_shape: int = 100, n_expr: int = 50, dtype=torch.float64):
         super().__init__()
         if model.shapedirs.shape[2] < n_shape or model.exprdirs.shape[2] < n_expr:
-            raise FlameFileError("E503", f"FLAME model {model.name!r} has fewer than "
-                                 f"{n_shape} identity / {n_expr} expression components", "")
+            raise FlameFileError(
+                "E503",
+                f"FLAME model {model.name!r} has fewer than "
+                f"{n_shape} identity / {n_expr} expression components",
+                "",
+            )
         self.n_shape, self.n_expr = n_shape, n_expr
         t = lambda a: torch.as_tensor(np.asarray(a), dtype=dtype)  # noqa: E731
         dirs = np.concatenate([model.shapedirs[..., :n_shape], model.exprdirs[..., :n_expr]], axis=2)
@@ -158,9 +165,16 @@ class FlameLayer(torch.nn.Module):
     def forward(self, p: FlameParams) -> dict[str, Tensor]:
         """Returns ``vertices`` (B, V, 3), ``joints`` (B, 5, 3), ``landmarks`` (B, 68, 3), ``A``."""
         coeffs = torch.cat([p.betas[:, : self.n_shape], p.expression[:, : self.n_expr]], dim=1)
-        verts, joints, A = lbs(coeffs.to(self.v_template.dtype), p.full_pose.to(self.v_template.dtype),
-                               self.v_template, self.shapedirs, self.posedirs, self.J_regressor,
-                               self.parents, self.weights)
+        verts, joints, A = lbs(
+            coeffs.to(self.v_template.dtype),
+            p.full_pose.to(self.v_template.dtype),
+            self.v_template,
+            self.shapedirs,
+            self.posedirs,
+            self.J_regressor,
+            self.parents,
+            self.weights,
+        )
         transl = p.transl.to(verts.dtype)[:, None]
         verts = verts + transl
         joints = joints + transl
@@ -172,5 +186,7 @@ class FlameLayer(torch.nn.Module):
         B = betas.shape[0]
         expr = expression if expression is not None else betas.new_zeros(B, self.n_expr)
         coeffs = torch.cat([betas[:, : self.n_shape], expr[:, : self.n_expr]], dim=1)
-        v = self.v_template[None] + torch.einsum("bk,vdk->bvd", coeffs.to(self.v_template.dtype), self.shapedirs)
+        v = self.v_template[None] + torch.einsum(
+            "bk,vdk->bvd", coeffs.to(self.v_template.dtype), self.shapedirs
+        )
         return torch.einsum("jv,bvd->bjd", self.J_regressor, v)

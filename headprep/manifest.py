@@ -1,0 +1,240 @@
+"""Dataset manifests (``data_manifests/README.md`` documents the CSV schema).
+
+A manifest is a CSV with one row per scan. Paths are relative to the dataset root, which
+is the manifest's folder unless ``--root`` says otherwise; a path that leaves the root
+(``..``, absolute, or a symlink pointing out) is refused with E111.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import re
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from headprep.errors import InputError
+from headprep.scan import UNIT_TO_M
+
+COLUMNS = (
+    "scan_id",
+    "subject",
+    "expression",
+    "mesh",
+    "texture",
+    "unit",
+    "split",
+    "sha256",
+    "tags",
+    "up",
+    "forward",
+)
+REQUIRED = ("scan_id", "mesh")
+AXES = {f"{s}{a}" for s in "+-" for a in "xyz"}
+FACEVERSE_EXCLUDED_SUBJECTS = ("101",)  # wears a hat; GANHead trains on 2,289 of 2,310 scans
+
+
+@dataclass(frozen=True)
+class ScanRow:
+    """One manifest row.
+
+    Attributes:
+        scan_id: unique id (file-system safe).
+        subject / expression: dataset labels (FaceVerse ``NNN_EE``).
+        mesh / texture: paths relative to the dataset root ('' = from the MTL).
+        unit: mm, cm or m.  split: train / val / test / exclude.
+        sha256: of the mesh file ('' = not pinned).  tags: ';'-separated.
+        up / forward: scan axes such as +y / +z ('' = unknown; landmarks probes them).
+    """
+
+    scan_id: str
+    mesh: str
+    subject: str = ""
+    expression: str = ""
+    texture: str = ""
+    unit: str = "m"
+    split: str = "train"
+    sha256: str = ""
+    tags: str = ""
+    up: str = ""
+    forward: str = ""
+
+
+@dataclass
+class Manifest:
+    rows: list[ScanRow]
+    root: Path
+    path: Path | None = None
+    skipped: list[tuple[str, str]] = field(default_factory=list)
+
+    def resolve(self, row: ScanRow, which: str = "mesh") -> Path | None:
+        """Absolute path of a row's mesh or texture, refusing paths outside the root."""
+        rel = getattr(row, which)
+        if not rel:
+            return None
+        return resolve_inside(self.root, rel, row.scan_id)
+
+    def sorted_rows(self) -> list[ScanRow]:
+        return sorted(self.rows, key=lambda r: r.scan_id)
+
+
+def resolve_inside(root: Path, rel: str, scan_id: str) -> Path:
+    p = Path(rel)
+    hint = "manifest paths must be relative to the dataset root and stay inside it"
+    if p.is_absolute() or ".." in p.parts:
+        raise InputError("E111", f"scan {scan_id!r}: path {rel!r} escapes the dataset root {root}", hint)
+    full = root / p
+    try:
+        full.resolve().relative_to(root.resolve())
+    except ValueError:
+        raise InputError(
+            "E111",
+            f"scan {scan_id!r}: path {rel!r} resolves outside the dataset root {root} (symlink?)",
+            hint,
+        ) from None
+    return full
+
+
+def read_manifest(path: str | Path, root: str | Path | None = None) -> Manifest:
+    """Read and validate a manifest CSV (E112 on malformed rows)."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(
+            "E112",
+            f"manifest {path} not found",
+            "build one with 'headprep manifest glob ROOT PATTERN --out FILE.csv'",
+        )
+    declared_root = None
+    with open(path, newline="") as fh:
+        first = fh.readline()
+        if first.startswith("#root="):
+            declared_root = Path(first[len("#root=") :].strip())
+            if not declared_root.is_absolute():
+                declared_root = path.parent / declared_root
+        else:
+            fh.seek(0)
+        reader = csv.DictReader(fh)
+        header = reader.fieldnames or []
+        missing = [c for c in REQUIRED if c not in header]
+        if missing:
+            raise InputError(
+                "E112",
+                f"manifest {path}: missing column(s) {missing}",
+                f"columns: {', '.join(COLUMNS)} (see data_manifests/README.md)",
+            )
+        unknown = [c for c in header if c not in COLUMNS]
+        if unknown:
+            raise InputError(
+                "E112", f"manifest {path}: unknown column(s) {unknown}", f"columns: {', '.join(COLUMNS)}"
+            )
+        rows, seen = [], set()
+        for i, rec in enumerate(reader, start=2):
+            rec = {k: (v or "").strip() for k, v in rec.items() if k}
+            sid = rec.get("scan_id", "")
+            if not sid or not re.fullmatch(r"[A-Za-z0-9_.\-]+", sid):
+                raise InputError(
+                    "E112",
+                    f"manifest {path} line {i}: bad scan_id {sid!r}",
+                    "use letters, digits, '_', '-', '.'",
+                )
+            if sid in seen:
+                raise InputError("E112", f"manifest {path} line {i}: duplicate scan_id {sid!r}", "")
+            seen.add(sid)
+            unit = rec.get("unit") or "m"
+            if unit not in UNIT_TO_M:
+                raise InputError(
+                    "E112", f"manifest {path} line {i}: scan {sid!r} unit {unit!r}", "mm, cm or m"
+                )
+            for ax in ("up", "forward"):
+                if rec.get(ax) and rec[ax] not in AXES:
+                    raise InputError(
+                        "E112",
+                        f"manifest {path} line {i}: scan {sid!r} {ax}={rec[ax]!r}",
+                        "axes are +x, -x, +y, -y, +z, -z",
+                    )
+            rows.append(ScanRow(**{k: rec[k] for k in COLUMNS if k in rec and rec[k] != ""} | {"unit": unit}))
+    return Manifest(rows, Path(root) if root else (declared_root or path.parent), path)
+
+
+def write_manifest(rows: list[ScanRow], out: str | Path, root: str | Path | None = None) -> Path:
+    """Write a manifest; when ``root`` is not the output's folder a ``#root=`` first line
+    records it (absolute), so later commands find the files without ``--root``."""
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with open(out, "w", newline="") as fh:
+        if root is not None and Path(root).resolve() != out.parent.resolve():
+            fh.write(f"#root={Path(root).resolve()}\n")
+        w = csv.DictWriter(fh, fieldnames=COLUMNS, lineterminator="\n")
+        w.writeheader()
+        for r in sorted(rows, key=lambda r: r.scan_id):
+            w.writerow(asdict(r))
+    return out
+
+
+def _sha(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while b := fh.read(1 << 20):
+            h.update(b)
+    return h.hexdigest()
+
+
+def glob_manifest(
+    root: str | Path, pattern: str, unit: str = "m", hash_files: bool = True, up: str = "", forward: str = ""
+) -> Manifest:
+    """One row per file matching ``pattern`` under ``root`` (scan_id = relative path stem)."""
+    root = Path(root)
+    rows = []
+    for p in sorted(root.glob(pattern)):
+        if not p.is_file():
+            continue
+        rel = p.relative_to(root)
+        sid = re.sub(r"[^A-Za-z0-9_.\-]", "_", str(rel.with_suffix("")).replace("/", "__"))
+        resolve_inside(root, str(rel), sid)
+        rows.append(
+            ScanRow(
+                scan_id=sid,
+                mesh=str(rel),
+                unit=unit,
+                sha256=_sha(p) if hash_files else "",
+                up=up,
+                forward=forward,
+            )
+        )
+    return Manifest(rows, root)
+
+
+def faceverse_manifest(root: str | Path, hash_files: bool = False) -> Manifest:
+    """FaceVerse: ``<root>/<NNN_EE>/<NNN_EE>.obj`` (GANHead's layout) or ``<root>/NNN_EE.obj``.
+
+    Subject 101 wears a hat: its rows get split ``exclude`` (GANHead leaves it out).
+    Units and axes are not documented by FaceVerse: unit is left at 'm' and axes empty, so
+    fit-flame's similarity step estimates the scale and landmarks probes the orientation.
+    """
+    root = Path(root)
+    rows, skipped = [], []
+    candidates = sorted(set(root.glob("*/*.obj")) | set(root.glob("*.obj")))
+    for p in candidates:
+        m = re.fullmatch(r"(\d{3})_(\d{2})", p.stem)
+        if not m:
+            skipped.append((str(p.relative_to(root)), "name is not NNN_EE"))
+            continue
+        subject, expr = m.groups()
+        rel = p.relative_to(root)
+        tex = next((t for t in (p.with_suffix(".jpg"), p.with_suffix(".png")) if t.is_file()), None)
+        split = "exclude" if subject in FACEVERSE_EXCLUDED_SUBJECTS else "train"
+        tags = "faceverse;hat" if split == "exclude" else "faceverse"
+        rows.append(
+            ScanRow(
+                scan_id=p.stem,
+                mesh=str(rel),
+                subject=subject,
+                expression=expr,
+                texture=str(tex.relative_to(root)) if tex else "",
+                unit="m",
+                split=split,
+                sha256=_sha(p) if hash_files else "",
+                tags=tags,
+            )
+        )
+    return Manifest(rows, root, skipped=skipped)
