@@ -163,7 +163,7 @@ def load_scan(
     try:
         loaded = trimesh.load(path, process=False, maintain_order=True, skip_materials=False)
     except Exception as exc:  # trimesh raises many types on garbage
-        raise _err("E103", sid, path, f"mesh file unreadable: {type(exc).__name__}: {exc}", hint)
+        raise _err("E103", sid, path, f"mesh file unreadable: {type(exc).__name__}: {exc}", hint) from exc
     if isinstance(loaded, trimesh.Scene):
         geoms = [g for g in loaded.geometry.values() if isinstance(g, trimesh.Trimesh)]
         if not geoms:
