@@ -66,8 +66,16 @@ def data(tmp_path, monkeypatch):
 
 def _run(m, cache, cfg=None, **kw):
     cfg = cfg or load_config(None)
-    return runner.run_pipeline(["render", "landmarks"], cfg, m, cache, executor=InProcess(),
-                               rows=runner.select_rows(m), keep_going=True, **kw)
+    return runner.run_pipeline(
+        ["render", "landmarks"],
+        cfg,
+        m,
+        cache,
+        executor=InProcess(),
+        rows=runner.select_rows(m),
+        keep_going=True,
+        **kw,
+    )
 
 
 def test_bad_scans_fail_coded_and_batch_goes_on(data, tmp_cache):
@@ -79,7 +87,8 @@ def test_bad_scans_fail_coded_and_batch_goes_on(data, tmp_cache):
         assert f["scan_id"] in f["message"]
     assert s_lmk.computed == 4 and sorted(s_lmk.blocked) == ["s_bad", "s_escape", "s_missing"]
     assert not (tmp_cache / "render" / "s_bad").exists() or not any(
-        p.name[0] != "." and p.is_dir() for p in (tmp_cache / "render" / "s_bad").iterdir())
+        p.name[0] != "." and p.is_dir() for p in (tmp_cache / "render" / "s_bad").iterdir()
+    )
 
 
 def test_second_run_computes_nothing(data, tmp_cache):
@@ -122,10 +131,13 @@ def test_summary_and_status(data, tmp_cache):
     runs = sorted((tmp_cache / "runs").glob("*.json"))
     summary = json.loads(runs[-1].read_text())
     assert [s["stage"] for s in summary["stages"]] == ["render", "landmarks"]
-    st = runner.scan_status(load_config(None), data, tmp_cache, runner.select_rows(data), ["render", "landmarks"])
+    st = runner.scan_status(
+        load_config(None), data, tmp_cache, runner.select_rows(data), ["render", "landmarks"]
+    )
     assert st["render"]["s0"] == "cached"
     assert st["render"]["s_bad"].startswith("failed:E103")
     assert st["render"]["s_missing"] == "error:E101"
-    st2 = runner.scan_status(load_config(None, ["run.seed=9"]), data, tmp_cache, runner.select_rows(data),
-                             ["render"])
+    st2 = runner.scan_status(
+        load_config(None, ["run.seed=9"]), data, tmp_cache, runner.select_rows(data), ["render"]
+    )
     assert st2["render"]["s0"] == "stale"
