@@ -257,6 +257,9 @@ def gl_renderer(width: int, height: int):
     return r
 
 
+_select_platform()  # before anything imports OpenGL (pyrender, PyOpenGL)
+
+
 def gl_available() -> bool:
     try:
         gl_renderer(8, 8)
@@ -281,9 +284,9 @@ class PyrenderBackend:
     name = "pyrender"
 
     def __init__(self, sd: SceneData) -> None:
+        gl_renderer(8, 8)  # chooses the platform, then imports OpenGL; raises without a context
         import pyrender
 
-        gl_renderer(8, 8)  # raises when there is no context
         self.sd = sd
         scan = sd.scan
         self.shift = 0.5 * (sd.lo + sd.hi)  # keep float32 GL coordinates small

@@ -158,10 +158,18 @@ def load_scan(
     suffix = path.suffix.lower()
     if suffix not in MESH_SUFFIXES:
         raise _err("E108", sid, path, f"unsupported mesh format {suffix!r}", "convert to OBJ/PLY")
+    skip_materials = False
+    early_warnings: list[str] = []
     if suffix == ".obj":
         _precheck_obj(path, sid)
+        outside = _material_files_outside(path, Path(allowed_root) if allowed_root else path.parent)
+        if outside:
+            skip_materials = True
+            early_warnings.append(
+                f"material file(s) outside the dataset root not read: {outside}; untextured"
+            )
     try:
-        loaded = trimesh.load(path, process=False, maintain_order=True, skip_materials=False)
+        loaded = trimesh.load(path, process=False, maintain_order=True, skip_materials=skip_materials)
     except Exception as exc:  # trimesh raises many types on garbage
         raise _err("E103", sid, path, f"mesh file unreadable: {type(exc).__name__}: {exc}", hint) from exc
     if isinstance(loaded, trimesh.Scene):
@@ -187,8 +195,10 @@ def load_scan(
     if not (area > 0).any():
         raise _err("E106", sid, path, "every face has zero area", hint)
 
-    scan = Scan(sid, vertices, faces, unit=unit, up=up, forward=forward, source=str(path))
-    _attach_visuals(scan, loaded, path, texture_path, allowed_root)
+    scan = Scan(
+        sid, vertices, faces, unit=unit, up=up, forward=forward, source=str(path), warnings=early_warnings
+    )
+    _attach_visuals(scan, loaded, path, texture_path, allowed_root, use_materials=not skip_materials)
     return scan
 
 
@@ -223,7 +233,28 @@ def _precheck_obj(path: Path, sid: str) -> None:
         raise _err("E103", sid, path, "OBJ ends in a partial line (truncated)", "re-export the scan")
 
 
-def _attach_visuals(scan: Scan, mesh, path: Path, texture_path, allowed_root) -> None:
+def _material_files_outside(path: Path, root: Path) -> list[str]:
+    """MTL files and textures an OBJ refers to that lie outside ``root`` (never read)."""
+    bad = []
+    with open(path, errors="replace") as fh:
+        mtls = [line.split(None, 1)[1].strip() for line in fh if line.startswith("mtllib ")]
+    for name in mtls:
+        mtl = path.parent / name
+        if not _inside(mtl, root):
+            bad.append(name)
+            continue
+        if mtl.is_file():
+            for line in mtl.read_text(errors="replace").splitlines():
+                parts = line.strip().split()
+                if parts and parts[0].lower().startswith("map_") and len(parts) > 1:
+                    if not _inside(mtl.parent / parts[-1], root):
+                        bad.append(parts[-1])
+    return bad
+
+
+def _attach_visuals(
+    scan: Scan, mesh, path: Path, texture_path, allowed_root, use_materials: bool = True
+) -> None:
     import trimesh
     from PIL import Image
 
@@ -245,7 +276,7 @@ def _attach_visuals(scan: Scan, mesh, path: Path, texture_path, allowed_root) ->
             except Exception as exc:
                 scan.warnings.append(f"texture {tpath} is not an image ({exc}): untextured")
                 image = None
-    elif isinstance(visual, trimesh.visual.TextureVisuals):
+    elif use_materials and isinstance(visual, trimesh.visual.TextureVisuals):
         mat = visual.material
         image = getattr(mat, "image", None) or getattr(mat, "baseColorTexture", None)
         if image is None and scan.uv is not None:

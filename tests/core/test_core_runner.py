@@ -13,7 +13,7 @@ from headprep.artifacts import load_npz, save_npz
 from headprep.config import load_config
 from headprep.executors import InProcess
 from headprep.manifest import read_manifest
-from headprep.stages.base import StageConfig, StageSpec
+from headprep.stages.base import StageSpec
 
 CALLS = []
 
@@ -58,6 +58,10 @@ def data(tmp_path, monkeypatch):
         rows.append(f"s{i},s{i}.obj,m")
     (root / "bad.obj").write_text("v 0 0 0\nv 1 0\n")
     rows.append("s_bad,bad.obj,m")
+    (root / "empty.obj").write_bytes(b"")
+    rows.append("s_empty,empty.obj,m")
+    (root / "nan.obj").write_text("v 0 0 0\nv 1 0 nan\nv 0 1 0\nf 1 2 3\n")
+    rows.append("s_nan,nan.obj,m")
     rows.append("s_missing,nothere.obj,m")
     rows.append("s_escape,../x.obj,m")
     (root / "manifest.csv").write_text("\n".join(rows) + "\n")
@@ -82,10 +86,22 @@ def test_bad_scans_fail_coded_and_batch_goes_on(data, tmp_cache):
     s_render, s_lmk = _run(data, tmp_cache)
     assert s_render.computed == 4
     codes = {f["scan_id"]: f["code"] for f in s_render.failed}
-    assert codes == {"s_bad": "E103", "s_missing": "E101", "s_escape": "E111"}
+    assert codes == {
+        "s_bad": "E103",
+        "s_missing": "E101",
+        "s_escape": "E111",
+        "s_empty": "E102",
+        "s_nan": "E104",
+    }
     for f in s_render.failed:
         assert f["scan_id"] in f["message"]
-    assert s_lmk.computed == 4 and sorted(s_lmk.blocked) == ["s_bad", "s_escape", "s_missing"]
+    assert s_lmk.computed == 4 and sorted(s_lmk.blocked) == [
+        "s_bad",
+        "s_empty",
+        "s_escape",
+        "s_missing",
+        "s_nan",
+    ]
     assert not (tmp_cache / "render" / "s_bad").exists() or not any(
         p.name[0] != "." and p.is_dir() for p in (tmp_cache / "render" / "s_bad").iterdir()
     )

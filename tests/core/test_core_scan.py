@@ -71,3 +71,26 @@ def test_sample_texture_matches_analytic_ramp():
     c = sample_texture(img, q)
     np.testing.assert_allclose(c[:, 0], q[:, 0], rtol=0, atol=1.0 / 255 + 1e-9)
     np.testing.assert_allclose(c[:, 1], 1 - q[:, 1], rtol=0, atol=1.0 / 255 + 1e-9)
+
+
+def test_mtl_texture_outside_root_is_never_read(tmp_path, icosphere):
+    root = tmp_path / "root"
+    root.mkdir()
+    secret = tmp_path / "secret.png"
+    secret.write_bytes(b"not read")
+    m = icosphere.copy()
+    obj = "mtllib s.mtl\nusemtl m\n" + "".join(f"v {x} {y} {z}\n" for x, y, z in m.vertices)
+    obj += "".join("vt 0.5 0.5\n" for _ in m.vertices)
+    obj += "".join(f"f {a + 1}/{a + 1} {b + 1}/{b + 1} {c + 1}/{c + 1}\n" for a, b, c in m.faces)
+    (root / "s.obj").write_text(obj)
+    (root / "s.mtl").write_text("newmtl m\nmap_Kd ../secret.png\n")
+    s = load_scan(root / "s.obj", scan_id="s", allowed_root=root)
+    assert s.texture is None
+    assert any("outside the dataset root" in w for w in s.warnings)
+
+
+def test_texture_that_is_not_an_image_loads_untextured(tmp_path, icosphere):
+    icosphere.export(tmp_path / "s.obj")
+    (tmp_path / "tex.png").write_bytes(b"this is not a png")
+    s = load_scan(tmp_path / "s.obj", scan_id="s", texture_path=tmp_path / "tex.png")
+    assert s.texture is None and any("not an image" in w for w in s.warnings)

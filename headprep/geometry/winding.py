@@ -1,0 +1,65 @@
+"""Inside/outside labels from the generalised winding number (libigl's fast approximation).
+
+Raw scans are not watertight (holes at the neck, eyes, hair), so a ray-parity inside test
+(GANHead's kaolin ``check_sign``) flips labels along every ray that slips through a hole.
+The generalised winding number ``w(q) = (1 / 4 pi) sum_f solid_angle_f(q)`` is 1 inside and
+0 outside a closed surface and degrades gracefully on open ones: a point below an isolated
+hole of radius a at distance d still sees ``w = 1/2 + d / (2 sqrt(d^2 + a^2)) > 1/2``.
+``igl.fast_winding_number`` evaluates it with a Barnes-Hut tree (exact in the near field).
+
+Orientation: w is +1 inside for outward-facing triangles. A scan whose triangles all face
+inwards gives -1; :func:`orientation_sign` detects that from the signed volume about the
+vertex centroid and :func:`inside_labels` corrects for it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+WINDING_THRESHOLD = 0.5  # inside where the (orientation-corrected) winding number exceeds this
+
+
+def orientation_sign(vertices: np.ndarray, faces: np.ndarray) -> float:
+    """+1 when the mesh encloses positive signed volume (outward normals), else -1.
+
+    The signed volume is summed over tetrahedra (centroid, v0, v1, v2); for an open scan it
+    is still dominated by the closed part of the head, so the sign is meaningful.
+    """
+    c = vertices.mean(axis=0)
+    a = vertices[faces[:, 0]] - c
+    b = vertices[faces[:, 1]] - c
+    d = vertices[faces[:, 2]] - c
+    vol = np.einsum("ij,ij->i", a, np.cross(b, d)).sum() / 6.0
+    return 1.0 if vol >= 0 else -1.0
+
+
+def winding_numbers(vertices: np.ndarray, faces: np.ndarray, queries: np.ndarray) -> np.ndarray:
+    """(Q,) fast generalised winding numbers of ``queries`` w.r.t. the mesh (float64)."""
+    import igl
+
+    V = np.ascontiguousarray(vertices, dtype=np.float64)
+    F = np.ascontiguousarray(faces, dtype=np.int64)
+    Q = np.ascontiguousarray(queries, dtype=np.float64)
+    if len(Q) == 0:
+        return np.zeros(0)
+    return np.asarray(igl.fast_winding_number(V, F, Q), dtype=np.float64)
+
+
+def inside_labels(vertices: np.ndarray, faces: np.ndarray, queries: np.ndarray,
+                  threshold: float = WINDING_THRESHOLD, sign: float | None = None,
+                  ) -> tuple[np.ndarray, np.ndarray, float]:
+    """Inside test by winding number.
+
+    Args:
+        vertices, faces: the mesh (need not be watertight).
+        queries: (Q, 3) points.
+        threshold: inside where ``sign * w > threshold``.
+        sign: orientation sign; ``None`` detects it with :func:`orientation_sign`.
+
+    Returns:
+        (inside (Q,) bool, orientation-corrected winding numbers (Q,), sign used).
+    """
+    if sign is None:
+        sign = orientation_sign(vertices, faces)
+    w = sign * winding_numbers(vertices, faces, queries)
+    return w > threshold, w, sign
