@@ -53,8 +53,10 @@ N_BLENDSHAPES = 400
 ROW_SUM_ATOL = 1e-4  # rows of J_regressor / weights / barycentrics must sum to 1 within this
 TEMPLATE_EXTENT_M = (0.1, 0.6)  # FLAME's template is ~0.32 m along its longest axis (in metres)
 
-DIR_HINT = ("put the files in one folder and point the config key `flame.dir` "
-            "(e.g. --set flame.dir=/path/to/flame) or the environment variable HEADPREP_FLAME_DIR at it")
+DIR_HINT = (
+    "put the files in one folder and point the config key `flame.dir` "
+    "(e.g. --set flame.dir=/path/to/flame) or the environment variable HEADPREP_FLAME_DIR at it"
+)
 WHERE_TO_GET = {
     "model": "download FLAME 2020 (generic_model.pkl) or FLAME 2023 (flame2023.pkl) from "
     "https://flame.is.tue.mpg.de (free registration; the licence forbids redistribution)",
@@ -71,8 +73,9 @@ _SHA_MEMO: dict[tuple[str, int, int], str] = {}
 def missing_file_error(path: Path, role: str) -> FlameFileError:
     """E501 for a missing FLAME file of ``role`` ('model', 'embedding', 'masks', 'dir')."""
     if role == "dir":
-        return FlameFileError("E501", f"FLAME folder {path} does not exist",
-                              f"{WHERE_TO_GET['model']}; {DIR_HINT}")
+        return FlameFileError(
+            "E501", f"FLAME folder {path} does not exist", f"{WHERE_TO_GET['model']}; {DIR_HINT}"
+        )
     return FlameFileError("E501", f"FLAME {role} file not found: {path}", f"{WHERE_TO_GET[role]}; {DIR_HINT}")
 
 
@@ -138,8 +141,11 @@ def read_model_file(path: Path) -> dict[str, np.ndarray]:
         raise malformed(src, f"expected a pickled dict of FLAME arrays, got {type(raw).__name__}")
     missing = [k for k in _MODEL_KEYS if k not in raw]
     if missing:
-        raise malformed(src, f"missing key(s) {missing}; found {sorted(map(str, raw))}",
-                        "is this a FLAME model file (generic_model.pkl / flame2023.pkl)?")
+        raise malformed(
+            src,
+            f"missing key(s) {missing}; found {sorted(map(str, raw))}",
+            "is this a FLAME model file (generic_model.pkl / flame2023.pkl)?",
+        )
     d = {k: to_plain(raw[k], f"{path.name}[{k!r}]") for k in _MODEL_KEYS}
     v = _float(d["v_template"], "v_template", src, 2)
     V = v.shape[0]
@@ -152,8 +158,11 @@ def read_model_file(path: Path) -> dict[str, np.ndarray]:
     }
     for name, (shape, arr) in expect.items():
         if arr.shape != shape:
-            raise malformed(src, f"{name} has shape {arr.shape}, expected {shape} (FLAME layout, "
-                            f"V = {V} from v_template; shapedirs = 300 identity + 100 expression)")
+            raise malformed(
+                src,
+                f"{name} has shape {arr.shape}, expected {shape} (FLAME layout, "
+                f"V = {V} from v_template; shapedirs = 300 identity + 100 expression)",
+            )
     faces = np.asarray(d["f"])
     if faces.ndim != 2 or faces.shape[1] != 3:
         raise malformed(src, f"f has shape {faces.shape}, expected (F, 3)")
@@ -172,11 +181,15 @@ def read_model_file(path: Path) -> dict[str, np.ndarray]:
         raise malformed(src, f"weights has negative entries (min {weights.min():.3g})")
     extent = float(np.ptp(v, axis=0).max())
     if not TEMPLATE_EXTENT_M[0] <= extent <= TEMPLATE_EXTENT_M[1]:
-        raise malformed(src, f"v_template spans {extent:.4g} along its longest axis; FLAME's template "
-                        f"is ~0.32 m (metres). Was the file rescaled (mm / cm / x6)?")
+        raise malformed(
+            src,
+            f"v_template spans {extent:.4g} along its longest axis; FLAME's template "
+            f"is ~0.32 m (metres). Was the file rescaled (mm / cm / x6)?",
+        )
     if V != 5023:
-        logger.warning("%s: %d vertices, not FLAME's 5023; landmark embedding and masks must match it",
-                       path, V)
+        logger.warning(
+            "%s: %d vertices, not FLAME's 5023; landmark embedding and masks must match it", path, V
+        )
     shapedirs = expect["shapedirs"][1]
     return {
         "v_template": v,
@@ -201,14 +214,18 @@ def read_embedding_file(path: Path, n_faces: int) -> tuple[np.ndarray, np.ndarra
     elif "lmk_face_idx" in obj and "lmk_b_coords" in obj:  # TF_FLAME / flame-fitting pkl
         faces, bary = obj["lmk_face_idx"], obj["lmk_b_coords"]
     else:
-        raise malformed(src, f"not a landmark embedding: keys {sorted(map(str, obj))}",
-                        WHERE_TO_GET["embedding"])
+        raise malformed(
+            src, f"not a landmark embedding: keys {sorted(map(str, obj))}", WHERE_TO_GET["embedding"]
+        )
     faces, bary = np.asarray(faces), np.asarray(bary)
     if faces.ndim == 2 and faces.shape[0] == 1:  # DECA stores (1, 68) / (1, 68, 3)
         faces, bary = faces[0], bary[0] if bary.ndim == 3 else bary
     if faces.shape == (51,):
-        raise malformed(src, "this is a 51-point embedding (iBUG 17-67 only); headprep needs all 68",
-                        WHERE_TO_GET["embedding"])
+        raise malformed(
+            src,
+            "this is a 51-point embedding (iBUG 17-67 only); headprep needs all 68",
+            WHERE_TO_GET["embedding"],
+        )
     if faces.shape != (68,) or bary.shape != (68, 3):
         raise malformed(src, f"embedding has shapes {faces.shape} / {bary.shape}, expected (68,) / (68, 3)")
     bary = _float(bary, "barycentric coordinates", src, 2)
@@ -221,9 +238,12 @@ def read_masks_file(path: Path | None, n_vertices: int) -> dict[str, np.ndarray]
     if path is None:
         return {}
     if not path.is_file():
-        logger.warning("FLAME masks file %s not found: the model has no region masks, so stages that "
-                       "exclude eyeballs / scalp / the neck boundary cannot. Hint: %s", path,
-                       WHERE_TO_GET["masks"])
+        logger.warning(
+            "FLAME masks file %s not found: the model has no region masks, so stages that "
+            "exclude eyeballs / scalp / the neck boundary cannot. Hint: %s",
+            path,
+            WHERE_TO_GET["masks"],
+        )
         return {}
     obj = _read_any(path)
     if not isinstance(obj, dict):
@@ -249,8 +269,8 @@ def _load_cached(path: Path) -> FlameModel | None:
     try:
         with np.load(path, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files}
-        masks = {k[len("mask__"):]: arrays.pop(k) for k in list(arrays) if k.startswith("mask__")}
-        name = str(arrays.pop("name"))
+        masks = {k[len("mask__") :]: arrays.pop(k) for k in list(arrays) if k.startswith("mask__")}
+        name = str(arrays.pop("name").reshape(-1)[0])  # save_npz stores 0-d arrays as (1,)
         return FlameModel(**arrays, masks=masks, name=name)
     except Exception as exc:  # noqa: BLE001 - a bad cache entry is rebuilt, never trusted
         logger.warning("ignoring unreadable FLAME cache %s (%s); rebuilding it", path, exc)
@@ -258,8 +278,21 @@ def _load_cached(path: Path) -> FlameModel | None:
 
 
 def _save_cached(path: Path, model: FlameModel) -> None:
-    arrays = {k: getattr(model, k) for k in ("v_template", "faces", "shapedirs", "exprdirs", "posedirs",
-                                             "J_regressor", "weights", "parents", "lmk_faces", "lmk_bary")}
+    arrays = {
+        k: getattr(model, k)
+        for k in (
+            "v_template",
+            "faces",
+            "shapedirs",
+            "exprdirs",
+            "posedirs",
+            "J_regressor",
+            "weights",
+            "parents",
+            "lmk_faces",
+            "lmk_bary",
+        )
+    }
     arrays.update({f"mask__{k}": v for k, v in model.masks.items()})
     arrays["name"] = np.array(model.name)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
@@ -298,8 +331,11 @@ def load_flame_files(
     dir = Path(dir).expanduser()
     if not dir.is_dir():
         raise missing_file_error(dir, "dir")
-    files: dict[str, Path | None] = {"model": dir / model_file, "embedding": dir / embedding_file,
-                                     "masks": dir / masks_file if masks_file else None}
+    files: dict[str, Path | None] = {
+        "model": dir / model_file,
+        "embedding": dir / embedding_file,
+        "masks": dir / masks_file if masks_file else None,
+    }
     for role in ("model", "embedding"):
         if not files[role].is_file():
             raise missing_file_error(files[role], role)
@@ -312,8 +348,13 @@ def load_flame_files(
     arrays = read_model_file(files["model"])
     lmk_faces, lmk_bary = read_embedding_file(files["embedding"], arrays["faces"].shape[0])
     masks = read_masks_file(files["masks"], arrays["v_template"].shape[0])
-    model = FlameModel(**arrays, lmk_faces=lmk_faces, lmk_bary=lmk_bary, masks=masks,
-                       name=f"FLAME {Path(model_file).name} + {Path(embedding_file).name}")
+    model = FlameModel(
+        **arrays,
+        lmk_faces=lmk_faces,
+        lmk_bary=lmk_bary,
+        masks=masks,
+        name=f"FLAME {Path(model_file).name} + {Path(embedding_file).name}",
+    )
     if cache_path is not None:
         _save_cached(cache_path, model)
     return model

@@ -64,7 +64,9 @@ _NUMPY_GLOBALS[("numpy", "dtype")] = np.dtype
 _BUILTIN_GLOBALS: dict[str, Any] = {"set": set, "frozenset": frozenset, "object": object}
 
 SPARSE_CLASS_NAMES = frozenset(
-    f"{fmt}_{kind}" for fmt in ("csc", "csr", "coo", "bsr", "dia", "lil", "dok") for kind in ("matrix", "array")
+    f"{fmt}_{kind}"
+    for fmt in ("csc", "csr", "coo", "bsr", "dia", "lil", "dok")
+    for kind in ("matrix", "array")
 )
 
 
@@ -84,7 +86,11 @@ class PickledStub:
         pass
 
     def __setstate__(self, state: Any) -> None:
-        if isinstance(state, tuple) and len(state) == 2 and all(s is None or isinstance(s, dict) for s in state):
+        if (
+            isinstance(state, tuple)
+            and len(state) == 2
+            and all(s is None or isinstance(s, dict) for s in state)
+        ):
             state = {**(state[0] or {}), **(state[1] or {})}  # (dict state, slot state)
         self.state = dict(state) if isinstance(state, dict) else {"__state__": state}
 
@@ -119,7 +125,7 @@ def refuse(source: str, what: str) -> FlameFileError:
     """The E502 error for a refused global / construct in ``source``."""
     return FlameFileError(
         "E502",
-        f"{source}: refusing to unpickle {what} (a pickle can run arbitrary code; nothing was executed)",
+        f"{source}: refusing to unpickle {what} (a pickle can run arbitrary code; it was not called)",
         _HINT_UNSAFE,
     )
 
@@ -143,7 +149,7 @@ class RestrictedUnpickler(pickle.Unpickler):
         super().__init__(file, encoding="latin1", fix_imports=False)
         self.source = source
 
-    def find_class(self, module: str, name: str) -> Any:  # noqa: D401 - pickle API
+    def find_class(self, module: str, name: str) -> Any:
         found = self._lookup(module, name)
         if found is None:
             raise refuse(self.source, f"the global '{module}.{name}'")
@@ -165,7 +171,7 @@ class RestrictedUnpickler(pickle.Unpickler):
         if (module == "scipy.sparse" or module.startswith("scipy.sparse.")) and name in SPARSE_CLASS_NAMES:
             return _stub_type(SparseStub, module, name)
         if module.startswith("torch"):
-            from headprep.flame import torch_pickle
+            from headprep.flame import torch_pickle  # imports this module: load it on demand
 
             return torch_pickle.outer_global(module, name, self.source)
         return None

@@ -56,11 +56,17 @@ def flame_file_paths(cfg: FlameConfig) -> dict[str, Path | None]:
     """The model / embedding / masks paths of a ``source="files"`` config (masks may be ``None``)."""
     d = cfg.resolved_dir()
     if d is None:
-        raise FlameFileError("E501", "flame.source is 'files' but no FLAME folder is configured",
-                             f"{WHERE_TO_GET['model']}; {DIR_HINT}")
+        raise FlameFileError(
+            "E501",
+            "flame.source is 'files' but no FLAME folder is configured",
+            f"{WHERE_TO_GET['model']}; {DIR_HINT}",
+        )
     d = d.expanduser()
-    return {"model": d / cfg.model_file, "embedding": d / cfg.embedding_file,
-            "masks": d / cfg.masks_file if cfg.masks_file else None}
+    return {
+        "model": d / cfg.model_file,
+        "embedding": d / cfg.embedding_file,
+        "masks": d / cfg.masks_file if cfg.masks_file else None,
+    }
 
 
 def _files_key(paths: dict[str, Path | None]) -> tuple:
@@ -90,12 +96,16 @@ def get_flame(cfg: FlameConfig) -> FlameModel:
     """
     if cfg.source == "standin":
         return _standin(cfg.standin_seed)
-    paths = flame_file_paths(cfg)
+    paths = flame_file_paths(cfg)  # raises E501 without a folder
     key = _files_key(paths)
     if key not in _FILES_MEMO:
-        d = paths["model"].parent
-        _FILES_MEMO[key] = load_flame_files(d, cfg.model_file, cfg.embedding_file, cfg.masks_file or None,
-                                            cache_dir=flame_cache_dir())
+        _FILES_MEMO[key] = load_flame_files(
+            cfg.resolved_dir(),
+            cfg.model_file,
+            cfg.embedding_file,
+            cfg.masks_file or None,
+            cache_dir=flame_cache_dir(),
+        )
     return _FILES_MEMO[key]
 
 

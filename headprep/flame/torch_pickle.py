@@ -25,6 +25,8 @@ from typing import Any
 
 import numpy as np
 
+from headprep.flame.safe_pickle import RestrictedUnpickler, malformed, refuse
+
 _LEGACY_MAGIC = 0x1950A86A20F9469CFC6C
 _LEGACY_PROTOCOL = 1001
 
@@ -63,8 +65,6 @@ def rebuild_tensor(
     hooks: Any = None, metadata: Any = None, *, copy: bool,
 ) -> np.ndarray:  # fmt: skip
     """``_rebuild_tensor_v2`` on a numpy storage, with bounds checks (no torch)."""
-    from headprep.flame.safe_pickle import malformed
-
     if not isinstance(storage, np.ndarray) or storage.ndim != 1:
         raise malformed(source, f"tensor storage is a {type(storage).__name__}, not decoded tensor data")
     try:
@@ -79,8 +79,11 @@ def rebuild_tensor(
         return np.zeros(size, dtype=storage.dtype)
     last = offset + sum((n - 1) * s for n, s in zip(size, stride))
     if last >= storage.size:
-        raise malformed(source, f"tensor (size={size}, stride={stride}, offset={offset}) runs past its "
-                        f"storage of {storage.size} elements")
+        raise malformed(
+            source,
+            f"tensor (size={size}, stride={stride}, offset={offset}) runs past its "
+            f"storage of {storage.size} elements",
+        )
     view = np.lib.stride_tricks.as_strided(
         storage[offset:], shape=size, strides=tuple(s * storage.itemsize for s in stride), writeable=False
     )
@@ -91,8 +94,6 @@ class _LegacyUnpickler:
     """One inner pickle of the legacy format: restricted globals + storage persistent ids."""
 
     def __init__(self, f: io.BytesIO, source: str, storages: dict, limit: int) -> None:
-        from headprep.flame.safe_pickle import RestrictedUnpickler, malformed, refuse
-
         outer = self
 
         class _Inner(RestrictedUnpickler):
@@ -109,19 +110,19 @@ class _LegacyUnpickler:
                 return outer.storage(pid)
 
         self.unpickler = _Inner(f, source)
-        self.source, self.storages, self.limit, self.malformed = source, storages, limit, malformed
+        self.source, self.storages, self.limit = source, storages, limit
 
     def load(self) -> Any:
         return self.unpickler.load()
 
     def storage(self, pid: Any) -> np.ndarray:
         if not (isinstance(pid, tuple) and len(pid) == 6 and pid[0] == "storage"):
-            raise self.malformed(self.source, f"unexpected persistent id {pid!r:.80} in torch tensor data")
+            raise malformed(self.source, f"unexpected persistent id {pid!r:.80} in torch tensor data")
         _, stype, key, _location, numel, view = pid
         if not isinstance(stype, StorageType) or not isinstance(numel, int) or numel < 0:
-            raise self.malformed(self.source, f"bad storage record {pid!r:.80}")
+            raise malformed(self.source, f"bad storage record {pid!r:.80}")
         if numel * stype.file_itemsize > self.limit:
-            raise self.malformed(self.source, f"storage of {numel} elements exceeds the data present")
+            raise malformed(self.source, f"storage of {numel} elements exceeds the data present")
         if key not in self.storages:
             self.storages[key] = (stype, np.zeros(numel, dtype=stype.dtype))
         root = self.storages[key][1]
@@ -129,7 +130,7 @@ class _LegacyUnpickler:
             return root
         _view_key, view_offset, view_size = view
         if not (0 <= view_offset and view_offset + view_size <= root.size):
-            raise self.malformed(self.source, f"storage view {view!r} outside its storage")
+            raise malformed(self.source, f"storage view {view!r} outside its storage")
         return root[view_offset : view_offset + view_size]
 
 
@@ -140,8 +141,6 @@ def load_legacy_bytes(data: Any, source: str) -> Any:
         data: the bytes (``str`` if the outer pickle was read with latin-1 from Python 2).
         source: file name for error messages.
     """
-    from headprep.flame.safe_pickle import malformed
-
     if isinstance(data, str):
         data = data.encode("latin1")
     if not isinstance(data, bytes | bytearray):
