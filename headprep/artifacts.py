@@ -20,7 +20,10 @@ def save_npz(path: str | Path, arrays: dict[str, np.ndarray], compress: bool = F
     with zipfile.ZipFile(path, "w", compression=mode) as zf:
         for key in sorted(arrays):
             buf = io.BytesIO()
-            np.lib.format.write_array(buf, np.ascontiguousarray(arrays[key]), allow_pickle=False)
+            arr = np.asarray(arrays[key])
+            if not arr.flags.c_contiguous:
+                arr = np.ascontiguousarray(arr)  # (never on 0-d arrays: it would make them 1-d)
+            np.lib.format.write_array(buf, arr, allow_pickle=False)
             info = zipfile.ZipInfo(f"{key}.npy", date_time=_EPOCH)
             info.compress_type = mode
             info.external_attr = 0o644 << 16

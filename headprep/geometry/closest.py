@@ -85,7 +85,7 @@ class ClosestPointQuery:
             return Closest(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0), np.zeros((0, 3)))
         order = morton_order(Q)
         sq, fid, pts = self._tree.squared_distance(self.vertices, self.faces, np.ascontiguousarray(Q[order]))
-        inv = np.empty_like(order)  # noqa: TID251 (fully overwritten on the next line)
+        inv = np.zeros_like(order)
         inv[order] = np.arange(n)
         fid = np.asarray(fid, dtype=np.int64)[inv]
         pts = np.asarray(pts, dtype=np.float64)[inv]

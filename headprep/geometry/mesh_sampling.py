@@ -47,8 +47,9 @@ def random_barycentrics(n: int, rng: np.random.Generator) -> np.ndarray:
     return np.stack([1.0 - s, s * (1.0 - r[:, 1]), s * r[:, 1]], axis=1)
 
 
-def sample_faces_by_area(areas: np.ndarray, n: int, rng: np.random.Generator,
-                         subset: np.ndarray | None = None) -> np.ndarray:
+def sample_faces_by_area(
+    areas: np.ndarray, n: int, rng: np.random.Generator, subset: np.ndarray | None = None
+) -> np.ndarray:
     """``n`` face ids drawn with probability proportional to area (with replacement).
 
     Args:
@@ -69,9 +70,14 @@ def sample_faces_by_area(areas: np.ndarray, n: int, rng: np.random.Generator,
     return ids[pick]
 
 
-def sample_area(vertices: np.ndarray, faces: np.ndarray, n: int, rng: np.random.Generator,
-                subset: np.ndarray | None = None, areas: np.ndarray | None = None,
-                ) -> tuple[np.ndarray, np.ndarray]:
+def sample_area(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    n: int,
+    rng: np.random.Generator,
+    subset: np.ndarray | None = None,
+    areas: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """Area-uniform surface samples as (face_ids (n,), barycentrics (n, 3))."""
     if areas is None:
         areas, _ = face_areas_normals(vertices, faces)
@@ -79,7 +85,9 @@ def sample_area(vertices: np.ndarray, faces: np.ndarray, n: int, rng: np.random.
     return fid, random_barycentrics(n, rng)
 
 
-def bary_points(vertices: np.ndarray, faces: np.ndarray, face_ids: np.ndarray, bary: np.ndarray) -> np.ndarray:
+def bary_points(
+    vertices: np.ndarray, faces: np.ndarray, face_ids: np.ndarray, bary: np.ndarray
+) -> np.ndarray:
     """(n, 3) points ``sum_k bary[:, k] * vertices[faces[face_ids, k]]``."""
     tri = vertices[faces[face_ids]]  # (n, 3 corners, 3)
     return np.einsum("nk,nkd->nd", bary, tri)

@@ -45,9 +45,13 @@ def winding_numbers(vertices: np.ndarray, faces: np.ndarray, queries: np.ndarray
     return np.asarray(igl.fast_winding_number(V, F, Q), dtype=np.float64)
 
 
-def inside_labels(vertices: np.ndarray, faces: np.ndarray, queries: np.ndarray,
-                  threshold: float = WINDING_THRESHOLD, sign: float | None = None,
-                  ) -> tuple[np.ndarray, np.ndarray, float]:
+def inside_labels(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    queries: np.ndarray,
+    threshold: float = WINDING_THRESHOLD,
+    sign: float | None = None,
+) -> tuple[np.ndarray, np.ndarray, float]:
     """Inside test by winding number.
 
     Args:
