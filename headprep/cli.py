@@ -190,8 +190,38 @@ def _not_built(name: str, doc: str):
     return command
 
 
+# fmt: off
+@app.command("train")
+def train_cli(config: ConfigOpt = None,
+              manifest: Annotated[Path | None, typer.Option("--manifest", "-m", help="manifest CSV (data.manifest)")] = None,
+              cache: Annotated[Path | None, typer.Option("--cache", help="stage cache (data.cache_dir)")] = None,
+              set_: SetOpt = None,
+              resume: Annotated[Path | None, typer.Option("--resume", help="checkpoint to resume from")] = None,
+              verbose: VerboseOpt = False) -> None:
+    """Train GANHead stage 1 (geometry + deformer) on the sample / skin-targets outputs.
+
+    Config: pipelines/train_tiny.toml (CPU, minutes) or pipelines/train_reference.toml (GPUs).
+    Multi-GPU: torchrun --nproc_per_node=N -m headprep.train --config ... (same code path).
+    Precompute and stage 2 (normal + texture) are not built yet.
+    """
+    from headprep.console import CONSOLE
+    from headprep.train.data_sources import run_from_config
+    from headprep.train.run_config import load_train_config
+    _setup_logging(verbose)
+    overrides = list(set_ or [])
+    if manifest is not None:
+        overrides.append(f"data.manifest={manifest}")
+    if cache is not None:
+        overrides.append(f"data.cache_dir={cache}")
+    try:
+        res = run_from_config(load_train_config(config, overrides), resume=resume)
+    except HeadprepError as exc:
+        _fail(exc)
+    CONSOLE.print(f"stage 1 done: {res.step} steps, run folder {res.run_dir}")
+# fmt: on
+
+
 for _name, _doc in [
-    ("train", "Train GANHead (stage 1 geometry + deformer, precompute, stage 2 normal + texture)."),
     ("generate", "Sample new heads from a trained model (mesh + turntable)."),
     ("animate", "Deform a generated or fitted avatar with FLAME pose / expression."),
     ("fit-scan", "Fit the model's codes to an unseen raw scan."),
@@ -253,6 +283,29 @@ def manifest_faceverse_cli(root: Path,
     n_train = sum(r.split == "train" for r in m.rows)
     CONSOLE.print(f"wrote {out}: {len(m.rows)} scans, {n_train} train, {len(m.rows) - n_train} excluded, "
                   f"{len(m.skipped)} files skipped")
+
+
+@export_app.command("ganhead")
+def export_ganhead_cli(config: ConfigOpt = None, manifest: ManifestOpt = Path("manifest.csv"),
+                       cache: CacheOpt = DEFAULT_CACHE, set_: SetOpt = None, root: RootOpt = None,
+                       out: Annotated[Path, typer.Option("--out", "-o", help="output folder")] = Path("ganhead_data")) -> None:
+    """Write OUT/<id>/{occupancy.npz, surface.npz, multi_view_256/, <id>_flame.pkl, <id>.obj} + the csv."""
+    from headprep.config import load_config
+    from headprep.console import CONSOLE
+    from headprep.export_run import export_ganhead
+    from headprep.manifest import read_manifest
+    from headprep.runner import select_rows
+    try:
+        cfg = load_config(config, set_ or [])
+        m = read_manifest(manifest, root)
+        done, failed = export_ganhead(cfg, m, cache, select_rows(m, splits=("train", "val", "test")), out)
+    except HeadprepError as exc:
+        _fail(exc)
+    CONSOLE.print(f"exported {len(done)} scans to {out}")
+    for f in failed:
+        CONSOLE.print(f"  [red]{f['scan_id']}: [{f['code']}] {f['message']}[/red]")
+    if failed:
+        raise typer.Exit(code=1)
 
 
 @config_app.command("show")

@@ -6,7 +6,7 @@ Layout written by :func:`export_scan` and :func:`write_csv` (reference/ganhead.m
                                                scan_verts, scan_faces, pts_d, occ_gt
     <out_dir>/<scan_id>/surface.npz            surface_points, surface_normals, surface_colors
     <out_dir>/<scan_id>/multi_view_256/%04d_{normal,rgb}.png   RGBA uint8, 9 yaw views
-    <out_dir>/flame_params/<scan_id>_flame.pkl  dict(scale, transl, pose, betas) of numpy arrays
+    <out_dir>/<scan_id>/<scan_id>_flame.pkl    dict(scale, transl, pose, betas) of numpy arrays
     <out_dir>/faceverse.csv                    id,dataset (row order = latent-code index)
 
 **Frame of every exported array: the "GANHead frame of the pkl"**, i.e. where the
@@ -274,9 +274,7 @@ def export_scan(
         _write_rgba(folder / "multi_view_256" / f"{k:04d}_normal.png", normal[k], mask[k])
         _write_rgba(folder / "multi_view_256" / f"{k:04d}_rgb.png", rgb[k], mask[k])
 
-    pkl_dir = Path(out_dir) / "flame_params"
-    pkl_dir.mkdir(parents=True, exist_ok=True)
-    with open(pkl_dir / f"{scan_id}_flame.pkl", "wb") as fh:  # plain numpy pickle (pandas.read_pickle)
+    with open(folder / f"{scan_id}_flame.pkl", "wb") as fh:  # plain numpy pickle (pandas.read_pickle)
         pickle.dump(params, fh, protocol=4)
     return folder
 

@@ -68,16 +68,20 @@ class ShapeRemovalConfig(StageConfig):
 class DeformerConfig(StageConfig):
     """Forward map + Broyden inverse (SNARF-style root finding)."""
 
-    init_bones: tuple[int, ...] = Field((0, 1, 2, 3, 4), description="bones whose rigid inverse seeds a candidate")
+    init_bones: tuple[int, ...] = Field(
+        (0, 1, 2, 3, 4), description="bones whose rigid inverse seeds a candidate"
+    )
     max_steps: int = Field(50, description="Broyden iterations (50 in stage 1, 10 in stage 2)")
     cvg_tol: float = Field(1e-5, description="converged when |f(x) - x_d| < cvg_tol (training-frame units)")
     dvg_tol: float = Field(1.0, description="diverged (dropped) when |f(x) - x_d| > dvg_tol")
     eps: float = Field(1e-6, description="smallest |denominator| of a Broyden rank-1 update")
     train_jacobian: Literal["autograd", "blend"] = Field(
-        "autograd", description="initial Jacobian in training: full autograd, or the blended rotation")
+        "autograd", description="initial Jacobian in training: full autograd, or the blended rotation"
+    )
     eval_jacobian: Literal["autograd", "blend"] = Field("blend", description="initial Jacobian in eval")
     grad_jacobian: Literal["autograd", "broyden"] = Field(
-        "autograd", description="Jacobian of the implicit-gradient correction: exact, or Broyden's estimate")
+        "autograd", description="Jacobian of the implicit-gradient correction: exact, or Broyden's estimate"
+    )
     canonical_jaw: float = Field(0.2, description="canonical jaw opening (rad about x)")
 
 
@@ -130,17 +134,25 @@ class TrainConfig(StageConfig):
     lambda_bone_w: float = Field(10.0, description="weight of the joint skinning-weight loss (first epochs)")
     pretrain_epochs: int = Field(1, description="epochs with the bone losses on")
     bone_points: int = Field(5, description="points per bone for the bone occupancy loss")
-    bone_jitter: float = Field(0.1, description="std of the jitter of the bone points' positions along the bone")
+    bone_jitter: float = Field(
+        0.1, description="std of the jitter of the bone points' positions along the bone"
+    )
     flame_weight_w: float = Field(0.2, description="FLAME loss: weight of the skinning-weight term")
     flame_weight_pose: float = Field(100.0, description="FLAME loss: weight of the pose-basis term")
     flame_weight_expr: float = Field(100.0, description="FLAME loss: weight of the expression-basis term")
     flame_max_sq_dist: float = Field(0.1, description="FLAME loss uses points within this squared distance")
     flame_targets: Literal["live", "precomputed_first_epoch"] = Field(
-        "live", description="'live': nearest canonical FLAME vertex of the current canonical points; "
-        "'precomputed_first_epoch': the skin-targets stage's surface points during the pretrain epochs")
-    precision: Literal["fp32", "bf16"] = Field("fp32", description="bf16 autocast of the generator and "
-                                               "occupancy net (CUDA only; root finding stays fp32)")
-    device: Literal["auto", "cpu", "cuda"] = Field("auto", description="training device", json_schema_extra=_NC)
+        "live",
+        description="'live': nearest canonical FLAME vertex of the current canonical points; "
+        "'precomputed_first_epoch': the skin-targets stage's surface points during the pretrain epochs",
+    )
+    precision: Literal["fp32", "bf16"] = Field(
+        "fp32",
+        description="bf16 autocast of the generator and occupancy net (CUDA only; root finding stays fp32)",
+    )
+    device: Literal["auto", "cpu", "cuda"] = Field(
+        "auto", description="training device", json_schema_extra=_NC
+    )
     num_workers: int = Field(0, description="data-loader worker processes", json_schema_extra=_NC)
     log_every: int = Field(10, description="metrics CSV row every N steps", json_schema_extra=_NC)
     checkpoint_every: int = Field(1000, description="checkpoint every N steps", json_schema_extra=_NC)
@@ -149,5 +161,12 @@ class TrainConfig(StageConfig):
     @classmethod
     def tiny(cls) -> "TrainConfig":
         """Small preset: a few hundred points per scan, short runs, a larger learning rate."""
-        return cls(lr=3e-3, batch_size=2, points_near=256, points_uniform=64, max_epochs=30,
-                   checkpoint_every=200, bone_points=3)
+        return cls(
+            lr=3e-3,
+            batch_size=2,
+            points_near=256,
+            points_uniform=64,
+            max_epochs=30,
+            checkpoint_every=200,
+            bone_points=3,
+        )

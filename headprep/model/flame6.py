@@ -51,8 +51,13 @@ def to_train_model(model: FlameModel) -> FlameModel:
     T = flame_to_train(model.v_template)
     s = TRAIN_SCALE
     return dataclasses.replace(
-        model, v_template=apply(T, model.v_template), shapedirs=s * model.shapedirs,
-        exprdirs=s * model.exprdirs, posedirs=s * model.posedirs, name=f"{model.name} (FLAME6)")
+        model,
+        v_template=apply(T, model.v_template),
+        shapedirs=s * model.shapedirs,
+        exprdirs=s * model.exprdirs,
+        posedirs=s * model.posedirs,
+        name=f"{model.name} (FLAME6)",
+    )
 
 
 class Flame6(nn.Module):
@@ -66,8 +71,14 @@ class Flame6(nn.Module):
         dtype: float dtype of the buffers.
     """
 
-    def __init__(self, model: FlameModel, n_shape: int = 100, n_expr: int = 50, canonical_jaw: float = 0.2,
-                 dtype: torch.dtype = torch.float32) -> None:
+    def __init__(
+        self,
+        model: FlameModel,
+        n_shape: int = 100,
+        n_expr: int = 50,
+        canonical_jaw: float = 0.2,
+        dtype: torch.dtype = torch.float32,
+    ) -> None:
         super().__init__()
         m6 = to_train_model(model)
         self.layer = m6.layer(n_shape=n_shape, n_expr=n_expr, dtype=dtype)
@@ -112,11 +123,19 @@ class Flame6(nn.Module):
         """Deformer conditioning for target parameters ``p`` (FLAME frame values)."""
         tgt = self._run(p)
         cano = self.canonical(p.betas)
-        return SkinCond(A=tgt["A"], A_cano=cano["A"], pose_feature=tgt["pose_feature"],
-                        pose_feature_cano=cano["pose_feature"], expression=p.expression.to(self.dtype),
-                        transl=tgt["transl"], betas=p.betas.to(self.dtype))
+        return SkinCond(
+            A=tgt["A"],
+            A_cano=cano["A"],
+            pose_feature=tgt["pose_feature"],
+            pose_feature_cano=cano["pose_feature"],
+            expression=p.expression.to(self.dtype),
+            transl=tgt["transl"],
+            betas=p.betas.to(self.dtype),
+        )
 
 
 def params_to(p: FlameParams, device, dtype: torch.dtype | None = None) -> FlameParams:
     """Move (and optionally cast) every field of ``p``."""
-    return FlameParams(**{f.name: getattr(p, f.name).to(device=device, dtype=dtype) for f in dataclasses.fields(p)})
+    return FlameParams(
+        **{f.name: getattr(p, f.name).to(device=device, dtype=dtype) for f in dataclasses.fields(p)}
+    )

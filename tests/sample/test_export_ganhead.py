@@ -79,7 +79,7 @@ def test_export_exact_keys_shapes_dtypes(exported):
     assert sorted(p.name for p in (folder / "multi_view_256").iterdir()) == sorted(
         f"{k:04d}_{kind}.png" for k in range(9) for kind in ("normal", "rgb")
     )
-    assert (root / "flame_params" / "scan_001_flame.pkl").is_file()
+    assert (root / "scan_001" / "scan_001_flame.pkl").is_file()
 
 
 def test_export_reads_back_like_the_reference_loader(exported):
@@ -102,7 +102,7 @@ def test_export_reads_back_like_the_reference_loader(exported):
     t = (img / 255.0 - 0.5) / 0.5  # ToTensor + Normalize(0.5, 0.5)
     alpha = np.asarray(PIL.Image.open(folder / "multi_view_256" / "0003_rgb.png"))[..., 3]
     assert np.all(t[alpha == 0] == 1.0) and (alpha == 255).any()
-    with open(root / "flame_params" / "scan_001_flame.pkl", "rb") as fh:
+    with open(root / "scan_001" / "scan_001_flame.pkl", "rb") as fh:
         pkl = pickle.load(fh)
     assert sorted(pkl) == ["betas", "pose", "scale", "transl"]
     assert pkl["transl"].shape == (1, 3) and pkl["pose"].shape == (15,) and pkl["betas"].shape == (150,)
@@ -120,7 +120,7 @@ def test_export_frame_is_flame6_of_the_169_vector_and_of_the_pkl(exported, toy_f
     # the scan is the posed FLAME mesh: it must coincide with FLAME6(169) in the exported frame
     np.testing.assert_allclose(f["scan_verts"], v169, rtol=0, atol=FRAME_TOL)
     # and the reference preprocess.py mapping of the pkl lands there too
-    pkl = pickle.load(open(root / "flame_params" / "scan_001_flame.pkl", "rb"))
+    pkl = pickle.load(open(root / "scan_001" / "scan_001_flame.pkl", "rb"))
     ref = 6.0 / pkl["scale"][0] * (scan_to_ganhead(c.scan, c.scan.vertices) - pkl["transl"])
     ref[:, 2] += flame_to_train(toy_flame.v_template)[2, 3]
     np.testing.assert_allclose(f["scan_verts"], ref, rtol=0, atol=FRAME_TOL)
@@ -187,7 +187,7 @@ def test_export_is_deterministic(exported, toy_flame, tmp_path):
     for p in sorted(folder.rglob("*")):
         if p.is_file():
             assert p.read_bytes() == (again / p.relative_to(folder)).read_bytes(), p.name
-    pk = "flame_params/scan_001_flame.pkl"
+    pk = "scan_001/scan_001_flame.pkl"
     assert (root / pk).read_bytes() == (tmp_path / pk).read_bytes()
 
 

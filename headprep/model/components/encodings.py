@@ -20,7 +20,9 @@ class PositionalEncoding(nn.Module):
         super().__init__()
         self.in_dim = in_dim
         self.n_frequencies = n_frequencies
-        self.register_buffer("freqs", 2.0 ** torch.arange(n_frequencies, dtype=torch.float32), persistent=False)
+        self.register_buffer(
+            "freqs", 2.0 ** torch.arange(n_frequencies, dtype=torch.float32), persistent=False
+        )
 
     def get_out_dim(self) -> int:
         return self.in_dim * (1 + 2 * self.n_frequencies)

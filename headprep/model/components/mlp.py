@@ -9,8 +9,10 @@ activation (the input of the last linear layer before any skip concatenation): 2
 the geometry net (256 - 27).
 
 Geometric initialisation (occupancy sign: positive logit inside) follows the IDR recipe:
-hidden weights N(0, sqrt(2 / out)), biases 0, the positional-encoding columns of layer 0
-and of skip layers zeroed (so the net starts as a function of xyz and the condition), and
+hidden weights N(0, sqrt(2 / out)), biases 0, the positional-encoding and condition columns
+of layer 0 and the PE columns of skip layers zeroed (so the net starts as a function of xyz
+alone: our generator's features are O(1) at a zero code, and random condition columns
+would break the ball; the reference keeps them random), and
 the last layer N(-sqrt(pi / fan_in), 1e-4) with bias ``init_bias``: a ball of radius about
 ``init_bias`` that is inside.
 """
@@ -19,12 +21,28 @@ import math
 from typing import Literal
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 from torch.nn.utils import parametrizations
 
 from headprep.model.components.encodings import PositionalEncoding
 
 LastInit = Literal["default", "geometric", "zero"]
+
+
+class ScaledSoftplus(nn.Module):
+    """``softplus(beta x) / beta`` (= ``nn.Softplus(beta)``, linear above beta x = 20).
+
+    Written through the beta = 1 kernel, which is about 10x faster on CPU than PyTorch's
+    beta != 1 path.
+    """
+
+    def __init__(self, beta: float = 100.0) -> None:
+        super().__init__()
+        self.beta = beta
+
+    def forward(self, x: Tensor) -> Tensor:
+        return F.softplus(x * self.beta) / self.beta
 
 
 class ImplicitMLP(nn.Module):
@@ -84,12 +102,13 @@ class ImplicitMLP(nn.Module):
                         lin.parametrizations.weight.original0.zero_()  # gain g = 0 -> weight 0
             layers.append(lin)
         self.layers = nn.ModuleList(layers)
-        self.activation = nn.Softplus(beta=softplus_beta)
+        self.activation = ScaledSoftplus(softplus_beta)
         # the feature is the last hidden activation, before any skip concatenation
         self.feature_dim = dims[-2] - d_emb if self.n_linear - 1 in self.skip_in else dims[-2]
 
-    def _init_layer(self, lin: nn.Linear, layer: int, geometric: bool, last_init: str, bias: float,
-                    weight_norm: bool) -> None:
+    def _init_layer(
+        self, lin: nn.Linear, layer: int, geometric: bool, last_init: str, bias: float, weight_norm: bool
+    ) -> None:
         last = layer == self.n_linear - 1
         with torch.no_grad():
             if last and last_init == "geometric":
@@ -106,8 +125,8 @@ class ImplicitMLP(nn.Module):
             elif geometric and not last:
                 nn.init.normal_(lin.weight, 0.0, math.sqrt(2.0 / lin.out_features))
                 nn.init.zeros_(lin.bias)
-                if self.multires > 0 and layer == 0:
-                    lin.weight[:, 3 : self.d_emb] = 0.0  # keep the xyz and condition columns
+                if layer == 0:
+                    lin.weight[:, 3:] = 0.0  # PE and condition columns: start as a function of xyz
                 elif self.multires > 0 and layer in self.skip_in:
                     lin.weight[:, -(self.d_emb - 3) :] = 0.0  # PE part of the skip concatenation
 

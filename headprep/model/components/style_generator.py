@@ -96,9 +96,12 @@ def sample_volume(volume: Tensor, points: Tensor) -> Tensor:
         points: (B, P, 3) as (x, y, z) in the volume's [-1, 1]^3 frame.
 
     Returns:
-        (B, P, C).
+        (B, P, C) float32.
     """
     B, P = points.shape[:2]
-    grid = points.reshape(B, P, 1, 1, 3).to(volume.dtype)
-    feat = F.grid_sample(volume, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+    # float32 coordinates and volume even under bf16 autocast: bf16 would quantise the sample
+    # positions to ~1/128 of the cube, coarser than the near-surface noise
+    with torch.autocast(points.device.type, enabled=False):
+        grid = points.reshape(B, P, 1, 1, 3).float()
+        feat = F.grid_sample(volume.float(), grid, mode="bilinear", padding_mode="zeros", align_corners=True)
     return feat.reshape(B, volume.shape[1], P).transpose(1, 2)

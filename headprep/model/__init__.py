@@ -1,0 +1,1 @@
+"""GANHead model: components, fields, the deformer (C, D, Broyden inverse), wiring and losses."""

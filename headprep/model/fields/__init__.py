@@ -1,0 +1,1 @@
+"""Canonical-space fields of GANHead (stage 1: occupancy)."""

@@ -1,0 +1,1 @@
+"""GANHead training: stage-1 data, loop, checkpoints, DDP (``python -m headprep.train``)."""

@@ -1,0 +1,145 @@
+"""The training-run file: ``[model]``, ``[train]``, ``[data]`` and ``[flame]`` TOML sections.
+
+Presets live in ``pipelines/train_tiny.toml`` and ``pipelines/train_reference.toml``; any
+key can be overridden with ``--set train.lr=5e-4`` style strings (JSON values with a
+string fallback, as the pipeline config). Unknown keys are E401, bad values E402.
+:func:`dump_toml` writes the resolved config into each run folder (``config.toml``).
+"""
+
+import json
+import tomllib
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, ValidationError
+
+from headprep.config import FlameConfig, parse_override
+from headprep.errors import ConfigError
+from headprep.model.config import ModelConfig, TrainConfig
+from headprep.stages.base import StageConfig
+
+
+class DataConfig(StageConfig):
+    """Where the training scans come from."""
+
+    source: Literal["synthetic", "cache"] = Field(
+        "cache",
+        description="'cache': the sample / skin-targets stage outputs; 'synthetic': posed scans "
+        "of the FLAME model generated in memory (tests, smoke runs)",
+    )
+    cache_dir: str = Field("headprep-cache", description="stage cache folder (source = 'cache')")
+    manifest: str = Field("manifest.csv", description="manifest of the scans to train on (source = 'cache')")
+    pipeline: str = Field(
+        "",
+        description="pipeline TOML the cache was built with: exact stage keys; "
+        "empty = each scan's most recent sample / fit-flame / skin-targets output",
+    )
+    splits: tuple[str, ...] = Field(("train",), description="manifest splits to train on (source = 'cache')")
+    max_cached_scans: int = Field(
+        64,
+        description="lazily loaded scans kept per process (source = 'cache')",
+        json_schema_extra={"cache": False},
+    )
+    n_scans: int = Field(4, description="synthetic scans (source = 'synthetic')")
+    seed: int = Field(0, description="seed of the synthetic scans")
+    n_near: int = Field(20000, description="near-surface occupancy points per synthetic scan")
+    n_uniform: int = Field(20000, description="uniform occupancy points per synthetic scan")
+    hair: float = Field(0.006, description="hair-cap thickness of synthetic scans (metres)")
+    pose_scale: float = Field(1.0, description="scale of the synthetic scans' random poses")
+
+
+class Stage1RunConfig(StageConfig):
+    """A whole stage-1 training run."""
+
+    name: str = Field(
+        "stage1", description="run name (recorded in the run folder)", json_schema_extra={"cache": False}
+    )
+    runs_dir: str = Field(
+        "runs", description="run folders go to <runs_dir>/<timestamp>/", json_schema_extra={"cache": False}
+    )
+    model: ModelConfig = ModelConfig()
+    train: TrainConfig = TrainConfig()
+    data: DataConfig = DataConfig()
+    flame: FlameConfig = FlameConfig()
+
+    @classmethod
+    def tiny(cls) -> "Stage1RunConfig":
+        """The ``tiny`` preset (what ``pipelines/train_tiny.toml`` holds)."""
+        return cls(
+            name="tiny",
+            model=ModelConfig.tiny(),
+            train=TrainConfig.tiny(),
+            data=DataConfig(source="synthetic", n_scans=2, n_near=4000, n_uniform=4000),
+        )
+
+
+def load_train_config(
+    path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()
+) -> Stage1RunConfig:
+    """Read a training TOML (or the defaults) and apply ``--set`` overrides."""
+    data: dict = {}
+    if path is not None:
+        path = Path(path)
+        if not path.is_file():
+            raise ConfigError(
+                "E402",
+                f"training config {path} not found",
+                "pass pipelines/train_tiny.toml or pipelines/train_reference.toml",
+            )
+        try:
+            data = tomllib.loads(path.read_text())
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError("E402", f"training config {path}: {exc}", "fix the TOML syntax") from exc
+    for text in overrides:
+        keys, value = parse_override(text)
+        node = data
+        for k in keys[:-1]:
+            node = node.setdefault(k, {})
+            if not isinstance(node, dict):
+                raise ConfigError("E402", f"--set {text!r}: {k} is not a section", "")
+        node[keys[-1]] = value
+    try:
+        return Stage1RunConfig.model_validate(data)
+    except ValidationError as exc:
+        unknown = [".".join(map(str, e["loc"])) for e in exc.errors() if e["type"] == "extra_forbidden"]
+        if unknown:
+            raise ConfigError(
+                "E401",
+                f"unknown training config key(s): {', '.join(unknown)} (in {path or '--set'})",
+                "see pipelines/train_reference.toml for every key",
+            ) from exc
+        msgs = "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors())
+        raise ConfigError(
+            "E402", f"bad training config value(s): {msgs}", "see pipelines/train_reference.toml"
+        ) from exc
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int | float):
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+
+def dump_toml(data: dict, prefix: str = "") -> str:
+    """Nested dict of scalars / lists -> TOML text (``None`` values are left out)."""
+    lines, tables = [], []
+    for k, v in data.items():
+        if isinstance(v, dict):
+            tables.append((k, v))
+        elif v is not None:
+            lines.append(f"{k} = {_toml_value(v)}")
+    out = []
+    if lines:
+        if prefix:
+            out.append(f"[{prefix}]")
+        out += lines
+        out.append("")
+    for k, v in tables:
+        out.append(dump_toml(v, f"{prefix}.{k}" if prefix else k))
+    return "\n".join(out)
