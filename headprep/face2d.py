@@ -63,7 +63,10 @@ def _predictor():
 def detect(image: np.ndarray, upsample: int = 1, threshold: float = 0.0) -> Detection | None:
     """Top-scoring frontal face of an RGB uint8 image, or None when no box scores above
     ``threshold``."""
-    img = np.ascontiguousarray(image, dtype=np.uint8)
+    return _run(np.ascontiguousarray(image, dtype=np.uint8), upsample, threshold)
+
+
+def _run(img: np.ndarray, upsample: int, threshold: float) -> Detection | None:
     rects, scores, _ = _detector().run(img, int(upsample), float(threshold))
     if len(rects) == 0:
         return None
@@ -94,7 +97,9 @@ def landmarks68(image: np.ndarray, box: tuple[int, int, int, int], subpixel: int
     x1, y1 = min(right + pad + 1, w), min(bottom + pad + 1, h)
     crop = img[y0:y1, x0:x1]
     s = int(subpixel)
-    big = np.ascontiguousarray(cv2.resize(crop, (crop.shape[1] * s, crop.shape[0] * s), interpolation=cv2.INTER_LINEAR))
+    big = np.ascontiguousarray(
+        cv2.resize(crop, (crop.shape[1] * s, crop.shape[0] * s), interpolation=cv2.INTER_LINEAR)
+    )
 
     def up(c: float, off: int) -> int:
         return int(round((c - off + 0.5) * s - 0.5))

@@ -13,8 +13,14 @@ YELLOW = (250, 220, 40)
 CYAN = (40, 220, 230)
 
 
-def draw_points(image: np.ndarray, points: np.ndarray, color=YELLOW, radius: float = 1.5,
-                highlight: np.ndarray | None = None, highlight_color=CYAN) -> np.ndarray:
+def draw_points(
+    image: np.ndarray,
+    points: np.ndarray,
+    color=YELLOW,
+    radius: float = 1.5,
+    highlight: np.ndarray | None = None,
+    highlight_color=CYAN,
+) -> np.ndarray:
     """Draw (N, 2) pixel points (u, v) as small discs; ``highlight`` (N,) bool uses a second
     colour."""
     from PIL import Image, ImageDraw
@@ -29,8 +35,14 @@ def draw_points(image: np.ndarray, points: np.ndarray, color=YELLOW, radius: flo
     return np.asarray(im, dtype=np.uint8)
 
 
-def contact_sheet(images: Sequence[np.ndarray], labels: Sequence[str], borders: Sequence[tuple] | None = None,
-                  tile: int = 256, cols: int = 4, border: int = 4) -> np.ndarray:
+def contact_sheet(
+    images: Sequence[np.ndarray],
+    labels: Sequence[str],
+    borders: Sequence[tuple] | None = None,
+    tile: int = 256,
+    cols: int = 4,
+    border: int = 4,
+) -> np.ndarray:
     """Tile images (resized to ``tile`` px) into one uint8 RGB sheet with a label under each
     and an optional coloured frame per tile."""
     from PIL import Image, ImageDraw
@@ -47,7 +59,9 @@ def contact_sheet(images: Sequence[np.ndarray], labels: Sequence[str], borders: 
         x, y = c * cell_w, r * cell_h
         if borders is not None and borders[i] is not None:
             draw.rectangle([x, y, x + cell_w - 1, y + tile + 2 * border - 1], fill=borders[i])
-        thumb = Image.fromarray(np.ascontiguousarray(img, dtype=np.uint8)).resize((tile, tile), Image.BILINEAR)
+        thumb = Image.fromarray(np.ascontiguousarray(img, dtype=np.uint8)).resize(
+            (tile, tile), Image.BILINEAR
+        )
         sheet.paste(thumb, (x + border, y + border))
         draw.text((x + border, y + tile + 2 * border), labels[i], fill=(230, 230, 230))
     return np.asarray(sheet, dtype=np.uint8)

@@ -3,10 +3,13 @@
 Both backends produce the same :class:`ViewBuffers` for one pinhole view (OpenCV camera,
 see :mod:`headprep.geometry.cameras`):
 
-- ``pyrender``: one flat (unlit) OpenGL pass gives the albedo image, the depth and the
-  coverage mask; face id + barycentrics come from casting the pixel-centre rays of the
-  covered pixels with embree (pyrender's colour buffer is multisampled, so a face-index
-  colour pass would blend ids at every triangle edge). Headless platform: OSMesa when
+- ``pyrender``: one flat (unlit) OpenGL pass gives the albedo image and the coverage mask;
+  face id + barycentrics come from casting the pixel-centre rays of the covered pixels with
+  embree (pyrender's colour buffer is multisampled, so a face-index colour pass would blend
+  ids at every triangle edge), and the depth is that of the hit's exact surface point. The
+  raster depth is kept only on covered pixels whose centre ray misses (and returned as
+  ``raster_depth``): llvmpipe's depth buffer is good to ~1e-7 of the scene under OSMesa but
+  only ~1e-4 under EGL (measured). Headless platform: OSMesa when
   ``libOSMesa`` is present, else EGL; ``PYOPENGL_PLATFORM`` wins when set (it must be set
   before OpenGL is first imported, which this module does lazily).
 - ``embree``: every pixel-centre ray inside the projected bounding box is cast; albedo is
@@ -30,7 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from headprep.geometry.cameras import CV_TO_GL, pixel_grid, pixel_rays, projected_box
+from headprep.geometry.cameras import CV_TO_GL, pixel_rays, projected_box
 from headprep.geometry.raycast import MeshRaycaster
 from headprep.scan import Scan
 
@@ -52,6 +55,7 @@ class ViewBuffers:
     face_id: np.ndarray  # (H, W) int32, -1 = no face under the pixel centre
     bary: np.ndarray  # (H, W, 3) float32 barycentrics of the pixel-centre hit
     normal: np.ndarray  # (H, W, 3) float32 unit normals (scan frame) towards the camera
+    raster_depth: np.ndarray | None = None  # (H, W) GL depth buffer (pyrender only), scan units
 
 
 class SceneData:
@@ -64,8 +68,9 @@ class SceneData:
         self.hi = scan.vertices.max(0)
         self.vertex_normals = welded_vertex_normals(scan.vertices, scan.faces)
         self.textured = scan.texture is not None and scan.uv is not None
-        self.color_source = "texture" if self.textured else ("vertex_colors" if scan.vertex_colors is not None
-                                                             else "none")
+        self.color_source = (
+            "texture" if self.textured else ("vertex_colors" if scan.vertex_colors is not None else "none")
+        )
         self._mips: list[np.ndarray] = [scan.texture] if self.textured else []
 
     def mip(self, level: int) -> np.ndarray:
@@ -74,8 +79,9 @@ class SceneData:
 
         while len(self._mips) <= level and min(self._mips[-1].shape[:2]) > 8:
             prev = self._mips[-1]
-            self._mips.append(cv2.resize(prev, (prev.shape[1] // 2, prev.shape[0] // 2),
-                                         interpolation=cv2.INTER_AREA))
+            self._mips.append(
+                cv2.resize(prev, (prev.shape[1] // 2, prev.shape[0] // 2), interpolation=cv2.INTER_AREA)
+            )
         return self._mips[min(level, len(self._mips) - 1)]
 
     def colors(self, face_id: np.ndarray, bary: np.ndarray, footprint: float = 1.0) -> np.ndarray:
@@ -103,38 +109,64 @@ class SceneData:
         return n
 
 
+def _texel_density(scan: Scan, face_id: np.ndarray) -> np.ndarray:
+    """Texels per scan unit of faces: sqrt(uv area in texels / world area); 0 if degenerate."""
+    tri = scan.faces[face_id]
+    p = scan.vertices[tri]
+    t = scan.uv[tri] * np.array(scan.texture.shape[1::-1], dtype=np.float64)
+    area_w = 0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1)
+    e1, e2 = t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]
+    area_t = 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+    return np.sqrt(area_t / np.maximum(area_w, 1e-300)) * (area_w > 0)
+
+
+def weld(vertices: np.ndarray) -> np.ndarray:
+    """Index (N,) of each vertex's position among the distinct positions (exact equality)."""
+    order = np.lexsort(vertices.T[::-1])
+    s = vertices[order]
+    new = np.ones(len(vertices), dtype=bool)
+    new[1:] = (s[1:] != s[:-1]).any(axis=1)
+    inverse = np.zeros(len(vertices), dtype=np.int64)
+    inverse[order] = np.cumsum(new) - 1
+    return inverse
+
+
 def welded_vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Area-weighted vertex normals accumulated over equal positions (UV seams split
     vertices in OBJ loaders), so seams do not show in the shading."""
-    _, inverse = np.unique(vertices, axis=0, return_inverse=True)
-    inverse = inverse.ravel()
+    inverse = weld(vertices)
     tri = vertices[faces]
     fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # length = 2 x area
-    acc = np.zeros((inverse.max() + 1, 3))
-    for k in range(3):
-        np.add.at(acc, inverse[faces[:, k]], fn)
+    n_pos = int(inverse.max()) + 1
+    ids = inverse[faces].ravel()  # (3F,) corner -> position
+    acc = np.stack([np.bincount(ids, weights=np.repeat(fn[:, d], 3), minlength=n_pos) for d in range(3)], 1)
     vn = acc[inverse]
     length = np.linalg.norm(vn, axis=1, keepdims=True)
     return np.where(length > 0, vn / np.maximum(length, 1e-300), 0.0)
 
 
 def bilinear_uint8(texture: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    """Bilinear lookup of a uint8 (H, W, 3) texture at uv (v up, wrapped); returns [0, 1]."""
+    """Bilinear lookup of a uint8 (H, W, 3) texture at uv (v up, wrapped); returns [0, 1].
+
+    Texel centres sit at ``(i + 0.5) / size``; row 0 of the image is v = 1.
+    """
+    import cv2
+
     h, w = texture.shape[:2]
-    u = np.mod(uv[:, 0], 1.0)
-    v = np.mod(uv[:, 1], 1.0)
-    x = u * w - 0.5
-    y = (1.0 - v) * h - 0.5
-    x0f, y0f = np.floor(x), np.floor(y)
-    fx = (x - x0f)[:, None]
-    fy = (y - y0f)[:, None]
-    x0 = np.clip(x0f.astype(np.int64), 0, w - 1)
-    y0 = np.clip(y0f.astype(np.int64), 0, h - 1)
-    x1 = np.clip(x0 + 1, 0, w - 1)
-    y1 = np.clip(y0 + 1, 0, h - 1)
-    top = texture[y0, x0] * (1 - fx) + texture[y0, x1] * fx
-    bottom = texture[y1, x0] * (1 - fx) + texture[y1, x1] * fx
-    return (top * (1 - fy) + bottom * fy) / 255.0
+    n = len(uv)
+    rows = max(1, -(-n // 1024))  # cv2.remap wants maps narrower than 32767 px
+    x = np.zeros(rows * 1024, dtype=np.float32)
+    y = np.zeros(rows * 1024, dtype=np.float32)
+    x[:n] = np.mod(uv[:, 0], 1.0) * w - 0.5
+    y[:n] = (1.0 - np.mod(uv[:, 1], 1.0)) * h - 0.5
+    out = cv2.remap(
+        texture,
+        x.reshape(rows, 1024),
+        y.reshape(rows, 1024),
+        interpolation=cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_REPLICATE,
+    )
+    return out.reshape(-1, texture.shape[2])[:n].astype(np.float64) / 255.0
 
 
 def to_uint8(img: np.ndarray) -> np.ndarray:
@@ -148,59 +180,73 @@ def shade(albedo: np.ndarray, normals: np.ndarray, c2w: np.ndarray, ambient: flo
     return albedo * (ambient + (1.0 - ambient) * diffuse)[:, None]
 
 
-def _footprint(sd: SceneData, face_id: np.ndarray, bary: np.ndarray, K: np.ndarray, depth: np.ndarray) -> float:
+def _footprint(sd: SceneData, face_id: np.ndarray, K: np.ndarray, depth: np.ndarray) -> float:
     """Median texels per pixel of the visible surface (drives the texture mip level)."""
     if not sd.textured or len(face_id) == 0:
         return 1.0
-    scan = sd.scan
-    tri = scan.faces[face_id]
-    # Texel density of a face: sqrt(uv area in texels / world area); one pixel covers
-    # depth / f world units at the hit.
-    p = scan.vertices[tri]
-    t = scan.uv[tri] * np.array(scan.texture.shape[1::-1], dtype=np.float64)
-    area_w = 0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1)
-    e1, e2 = t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]
-    area_t = 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
-    ok = area_w > 0
-    if not ok.any():
-        return 1.0
-    density = np.sqrt(area_t[ok] / area_w[ok])
-    return float(np.median(density * depth[ok] / K[0, 0]))
+    # A pixel covers depth / f world units; a face holds `density` texels per world unit.
+    # A fixed-stride subset of the hits is plenty for a median.
+    step = max(1, len(face_id) // 4096)
+    return float(np.median(_texel_density(sd.scan, face_id[::step]) * depth[::step] / K[0, 0]))
 
 
-def _fill(sd: SceneData, K, c2w, width, height, pix_uv, mask, ambient, albedo_gl=None) -> ViewBuffers:
-    """Cast the rays of ``pix_uv`` and fill every buffer (shared by both backends)."""
-    origins, dirs = pixel_rays(K, c2w, pix_uv)
-    hits = sd.caster.cast(origins, dirs)
-    hit = hits.hit
-    rows = pix_uv[:, 1].astype(np.int64)
-    cols = pix_uv[:, 0].astype(np.int64)
-    face_id = np.full((height, width), -1, dtype=np.int32)
-    bary = np.zeros((height, width, 3), dtype=np.float32)
-    normal = np.zeros((height, width, 3), dtype=np.float32)
-    depth = np.zeros((height, width), dtype=np.float64)
-    r, c = rows[hit], cols[hit]
-    fid, b = hits.face_id[hit], hits.bary[hit]
-    z = hits.t[hit] * (dirs[hit] @ c2w[:3, 2])
-    face_id[r, c] = fid
-    bary[r, c] = b
-    n = sd.normals(fid, b, dirs[hit])
-    normal[r, c] = n
-    if albedo_gl is None:
-        depth[r, c] = z
-        mask = np.zeros((height, width), dtype=bool)
-        mask[r, c] = True
-        alb = np.zeros((height, width, 3))
-        alb[r, c] = sd.colors(fid, b, _footprint(sd, fid, b, K, z))
+def new_buffers(width: int, height: int) -> ViewBuffers:
+    """Empty buffers of one view (background everywhere)."""
+    hw = (height, width)
+    return ViewBuffers(
+        np.zeros((*hw, 3), dtype=np.uint8),
+        np.zeros((*hw, 3), dtype=np.uint8),
+        np.zeros(hw),
+        np.zeros(hw, dtype=bool),
+        np.full(hw, -1, dtype=np.int32),
+        np.zeros((*hw, 3), dtype=np.float32),
+        np.zeros((*hw, 3), dtype=np.float32),
+    )
+
+
+def _fill(sd: SceneData, K, c2w, width, height, rows, cols, ambient, gl=None, out=None) -> ViewBuffers:
+    """Cast the pixel-centre rays of pixels (rows, cols) and fill every buffer (shared by
+    both backends). ``gl``: (albedo uint8 image, depth image) of a raster pass; ``out``:
+    background-initialised buffers to write into (e.g. views of the stage's arrays)."""
+    _, dirs = pixel_rays(K, c2w, np.stack([cols, rows], axis=1))
+    fid, b1, b2, _ = sd.caster.cast_raw(c2w[:3, 3], dirs)
+    hit = fid >= 0
+    pix = (rows * width + cols)[hit]
+    fid, dirs = fid[hit], dirs[hit]
+    b1, b2 = b1[hit], b2[hit]
+    bary = np.stack([1.0 - b1 - b2, b1, b2], axis=1)
+    n = sd.normals(fid, bary, dirs)
+    buf = out if out is not None else new_buffers(width, height)
+    npx = width * height
+    flat = {k: getattr(buf, k).reshape(npx, -1) for k in ("albedo", "lit", "bary", "normal")}
+    face_id, depth, mask = buf.face_id.reshape(npx), buf.depth.reshape(npx), buf.mask.reshape(npx)
+    face_id[pix] = fid
+    flat["bary"][pix] = bary
+    flat["normal"][pix] = n
+    # Depth of the exact surface point of each hit (float64; embree's float32 tfar is ~1e-6
+    # relative, an EGL depth buffer only ~1e-4): depth, face id and barycentrics agree.
+    pts = np.einsum("nk,nkd->nd", bary, sd.scan.vertices[sd.scan.faces[fid]])
+    z = (pts - c2w[:3, 3]) @ c2w[:3, 2]
+    if gl is None:
+        depth[pix] = z
+        mask[pix] = True
+        alb = sd.colors(fid, bary, _footprint(sd, fid, K, z))
+        flat["albedo"][pix] = to_uint8(alb)
+        lit_px, lit_val = pix, shade(alb, n, c2w, ambient)
     else:
-        alb = albedo_gl.astype(np.float64) / 255.0
-    albedo_u8 = to_uint8(alb) if albedo_gl is None else albedo_gl
-    lit = np.zeros((height, width, 3))
-    # Covered pixels whose centre ray missed keep the ambient term only.
-    nrm_all = normal.reshape(-1, 3).astype(np.float64)
-    m = mask.ravel()
-    lit.reshape(-1, 3)[m] = shade(alb.reshape(-1, 3)[m], nrm_all[m], c2w, ambient)
-    return ViewBuffers(albedo_u8, to_uint8(lit), depth, mask, face_id, bary, normal)
+        flat["albedo"][:] = np.asarray(gl[0]).reshape(npx, 3)
+        buf.raster_depth = np.ascontiguousarray(gl[1], dtype=np.float64)
+        raster = buf.raster_depth.reshape(npx)
+        mask[:] = raster > 0
+        depth[:] = raster  # the raster depth stays only where the centre ray missed
+        depth[pix] = z
+        lit_px = np.flatnonzero(mask)
+        # Covered pixels whose centre ray missed have a zero normal: ambient only.
+        lit_val = shade(
+            flat["albedo"][lit_px] / 255.0, flat["normal"][lit_px].astype(np.float64), c2w, ambient
+        )
+    flat["lit"][lit_px] = to_uint8(lit_val)
+    return buf
 
 
 class EmbreeBackend:
@@ -211,9 +257,12 @@ class EmbreeBackend:
     def __init__(self, sd: SceneData) -> None:
         self.sd = sd
 
-    def render(self, K: np.ndarray, c2w: np.ndarray, width: int, height: int, ambient: float) -> ViewBuffers:
-        box = projected_box(K, c2w, self.sd.lo, self.sd.hi, width, height)
-        return _fill(self.sd, K, c2w, width, height, pixel_grid(width, height, box), None, ambient)
+    def render(
+        self, K, c2w, width: int, height: int, ambient: float, out: ViewBuffers | None = None
+    ) -> ViewBuffers:
+        u0, v0, u1, v1 = projected_box(K, c2w, self.sd.lo, self.sd.hi, width, height)
+        rows, cols = np.mgrid[v0:v1, u0:u1]
+        return _fill(self.sd, K, c2w, width, height, rows.ravel(), cols.ravel(), ambient, out=out)
 
     def close(self) -> None:
         pass
@@ -289,49 +338,60 @@ class PyrenderBackend:
 
         self.sd = sd
         scan = sd.scan
-        self.shift = 0.5 * (sd.lo + sd.hi)  # keep float32 GL coordinates small
+        # GL works in float32: centre the scan and scale it to a unit diagonal, so that GL
+        # sees the same numbers whatever the unit (mm / cm / m renders match).
+        self.shift = 0.5 * (sd.lo + sd.hi)
+        self.scale = 1.0 / max(float(np.linalg.norm(sd.hi - sd.lo)), 1e-300)
         kwargs = {}
         if sd.textured:
-            tex = pyrender.Texture(source=np.ascontiguousarray(scan.texture), source_channels="RGB",
-                                   sampler=pyrender.Sampler(magFilter=0x2601, minFilter=0x2703))
+            tex = pyrender.Texture(
+                source=np.ascontiguousarray(scan.texture),
+                source_channels="RGB",
+                # bilinear within the nearest mip level (GL_LINEAR_MIPMAP_NEAREST), as the embree path
+                sampler=pyrender.Sampler(magFilter=0x2601, minFilter=0x2701),
+            )
             kwargs["texcoord_0"] = scan.uv.astype(np.float32)
-            material = pyrender.MetallicRoughnessMaterial(baseColorFactor=[1.0, 1.0, 1.0, 1.0],
-                                                          baseColorTexture=tex)
+            material = pyrender.MetallicRoughnessMaterial(
+                baseColorFactor=[1.0, 1.0, 1.0, 1.0], baseColorTexture=tex
+            )
         elif scan.vertex_colors is not None:
             kwargs["color_0"] = np.concatenate([scan.vertex_colors, np.ones((len(scan.vertices), 1))], 1)
             material = pyrender.MetallicRoughnessMaterial(baseColorFactor=[1.0, 1.0, 1.0, 1.0])
         else:
             g = UNTEXTURED_ALBEDO
             material = pyrender.MetallicRoughnessMaterial(baseColorFactor=[g, g, g, 1.0])
-        prim = pyrender.Primitive(positions=(scan.vertices - self.shift).astype(np.float32),
-                                  indices=scan.faces.astype(np.uint32), material=material, **kwargs)
+        prim = pyrender.Primitive(
+            positions=((scan.vertices - self.shift) * self.scale).astype(np.float32),
+            indices=scan.faces.astype(np.uint32),
+            material=material,
+            **kwargs,
+        )
         self.scene = pyrender.Scene(bg_color=[0.0, 0.0, 0.0, 0.0], ambient_light=[1.0, 1.0, 1.0])
         self.scene.add(pyrender.Mesh([prim]))
         self.camera = pyrender.IntrinsicsCamera(1.0, 1.0, 0.0, 0.0, znear=0.01, zfar=1.0)
         self.cam_node = self.scene.add(self.camera, pose=np.eye(4))
-        self.radius = 0.5 * float(np.linalg.norm(sd.hi - sd.lo))
+        self.radius = 0.5  # of the normalised scan
         self._flags = pyrender.RenderFlags.FLAT | pyrender.RenderFlags.SKIP_CULL_FACES
 
-    def render(self, K: np.ndarray, c2w: np.ndarray, width: int, height: int, ambient: float) -> ViewBuffers:
+    def render(
+        self, K, c2w, width: int, height: int, ambient: float, out: ViewBuffers | None = None
+    ) -> ViewBuffers:
         r = gl_renderer(width, height)
         cam = self.camera
         cam.fx, cam.fy = float(K[0, 0]), float(K[1, 1])
         cam.cx, cam.cy = float(K[0, 2]) + 0.5, float(K[1, 2]) + 0.5  # GL pixel centres at +0.5
-        dist = float(np.linalg.norm(c2w[:3, 3] - self.shift))
+        dist = float(np.linalg.norm(c2w[:3, 3] - self.shift)) * self.scale
         cam.znear = max(dist - 1.05 * self.radius, 1e-3 * dist)
         cam.zfar = dist + 1.05 * self.radius
         pose = c2w @ CV_TO_GL
-        pose[:3, 3] -= self.shift
+        pose[:3, 3] = (pose[:3, 3] - self.shift) * self.scale
         self.scene.set_pose(self.cam_node, pose)
         color, depth = r.render(self.scene, flags=self._flags)
+        # pyrender hands back negative-stride, read-only arrays: copy them contiguous.
         color = np.ascontiguousarray(color[..., :3])
-        depth = np.ascontiguousarray(depth, dtype=np.float64)
-        mask = depth > 0
-        rows, cols = np.nonzero(mask)
-        pix = np.stack([cols, rows], axis=1).astype(np.float64)
-        buf = _fill(self.sd, K, c2w, width, height, pix, mask, ambient, albedo_gl=color)
-        buf.depth = depth
-        return buf
+        depth = np.ascontiguousarray(depth, dtype=np.float64) / self.scale
+        rows, cols = np.nonzero(depth > 0)
+        return _fill(self.sd, K, c2w, width, height, rows, cols, ambient, gl=(color, depth), out=out)
 
     def close(self) -> None:
         self.scene.clear()

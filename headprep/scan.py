@@ -169,7 +169,9 @@ def load_scan(
                 f"material file(s) outside the dataset root not read: {outside}; untextured"
             )
     try:
-        loaded = trimesh.load(path, process=False, maintain_order=True, skip_materials=skip_materials)
+        # No maintain_order: with it trimesh keeps one UV per OBJ vertex (wrong at UV seams)
+        # or drops the UVs entirely when some vertices are unreferenced.
+        loaded = trimesh.load(path, process=False, skip_materials=skip_materials)
     except Exception as exc:  # trimesh raises many types on garbage
         raise _err("E103", sid, path, f"mesh file unreadable: {type(exc).__name__}: {exc}", hint) from exc
     if isinstance(loaded, trimesh.Scene):

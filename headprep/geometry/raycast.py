@@ -1,8 +1,9 @@
 """Exact ray casting onto a triangle mesh with embree (``embreex``, the engine behind
 ``trimesh.ray.ray_pyembree``).
 
-Embree works in float32; the mesh is shifted to its bounding-box centre before it is
-handed over, so precision is about 1e-7 of the mesh size. Hit points are recomputed in
+Embree works in float32; the mesh is shifted to its bounding-box centre and scaled to a
+unit diagonal before it is handed over, so precision is about 1e-7 of the mesh size and
+does not depend on the unit. Hit points are recomputed in
 float64 from the face id and barycentrics, so a hit lies exactly on its triangle.
 
 Barycentrics follow the convention ``p = b0 * v0 + b1 * v1 + b2 * v2`` with
@@ -39,39 +40,52 @@ class MeshRaycaster:
 
         self.vertices = np.ascontiguousarray(vertices, dtype=np.float64)
         self.faces = np.ascontiguousarray(faces, dtype=np.int64)
-        self.origin = 0.5 * (self.vertices.min(0) + self.vertices.max(0))
+        lo, hi = self.vertices.min(0), self.vertices.max(0)
+        self.origin = 0.5 * (lo + hi)
+        # Normalised coordinates (centre 0, diagonal 1): the same float32 numbers reach
+        # embree whatever the scan's unit.
+        self.scale = 1.0 / max(float(np.linalg.norm(hi - lo)), 1e-300)
         self._scene = rtcore_scene.EmbreeScene()
-        TriangleMesh(
-            scene=self._scene,
-            vertices=(self.vertices - self.origin).astype(np.float32),
-            indices=self.faces.astype(np.int32),
-        )
+        # embree may keep pointers to these buffers: hold them as long as the scene lives.
+        self._v32 = np.ascontiguousarray((self.vertices - self.origin) * self.scale, dtype=np.float32)
+        self._f32 = np.ascontiguousarray(self.faces, dtype=np.int32)
+        TriangleMesh(scene=self._scene, vertices=self._v32, indices=self._f32)
 
     def cast(self, origins: np.ndarray, directions: np.ndarray) -> Hits:
-        """First hits of rays ``origins + t * directions`` (directions need not be unit)."""
-        origins = np.asarray(origins, dtype=np.float64).reshape(-1, 3)
+        """First hits of rays ``origins + t * directions`` (directions need not be unit).
+
+        ``origins`` may be a single (3,) point shared by all rays.
+        """
         directions = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
         directions = directions / np.linalg.norm(directions, axis=1, keepdims=True)
-        n = len(origins)
-        face_id = np.full(n, -1, dtype=np.int64)
-        bary = np.zeros((n, 3))
-        points = np.zeros((n, 3))
-        t = np.zeros(n)
-        if n == 0:
-            return Hits(face_id, bary, points, t)
-        out = self._scene.run(
-            np.ascontiguousarray(origins - self.origin, dtype=np.float32),
-            np.ascontiguousarray(directions, dtype=np.float32),
-            output=1,
-        )
-        prim = out["primID"].astype(np.int64)
-        ok = prim >= 0
-        face_id[ok] = prim[ok]
-        b1 = out["u"][ok].astype(np.float64)
-        b2 = out["v"][ok].astype(np.float64)
-        bary[ok] = np.stack([1.0 - b1 - b2, b1, b2], axis=1)
-        tri = self.vertices[self.faces[face_id[ok]]]  # (M, 3 corners, 3)
-        points[ok] = np.einsum("mk,mkd->md", bary[ok], tri)
+        origins = np.broadcast_to(np.asarray(origins, dtype=np.float64), directions.shape)
+        face_id, b1, b2, _ = self.cast_raw(origins, directions)
+        ok = face_id >= 0
+        bary = np.zeros((len(face_id), 3))
+        bary[ok] = np.stack([1.0 - b1[ok] - b2[ok], b1[ok], b2[ok]], axis=1)
+        points = np.zeros((len(face_id), 3))
+        points[ok] = np.einsum("mk,mkd->md", bary[ok], self.vertices[self.faces[face_id[ok]]])
+        t = np.zeros(len(face_id))
         # Distance from the float64 hit point, projected on the ray (exact for points on it).
         t[ok] = np.einsum("md,md->m", points[ok] - origins[ok], directions[ok])
         return Hits(face_id, bary, points, t)
+
+    def cast_raw(self, origins: np.ndarray, directions: np.ndarray):
+        """Embree's float32 answer: face id (-1 miss), b1, b2 (float64) and the distance
+        ``tfar`` in units of the direction's length. For many rays (render buffers)."""
+        n = len(directions)
+        if n == 0:
+            z = np.zeros(0)
+            return np.zeros(0, dtype=np.int64), z, z, z
+        o = (np.broadcast_to(origins, (n, 3)) - self.origin) * self.scale
+        out = self._scene.run(
+            np.ascontiguousarray(o, dtype=np.float32),
+            np.ascontiguousarray(directions, dtype=np.float32),
+            output=1,
+        )
+        return (
+            out["primID"].astype(np.int64),
+            out["u"].astype(np.float64),
+            out["v"].astype(np.float64),
+            out["tfar"].astype(np.float64) / self.scale,
+        )

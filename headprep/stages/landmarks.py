@@ -1,7 +1,361 @@
-"""Stage `landmarks` (being built)."""
+"""Stage ``landmarks``: dlib's 68 iBUG points on every rendered view, lifted to the scan.
 
-from headprep.stages.base import StageConfig
+Per view: dlib's HOG frontal detector (``upsample``, top-scoring box above
+``score_threshold``; searched inside the view's mask box for speed) and the 68-point
+predictor at sub-pixel precision (:mod:`headprep.face2d`). Each point is lifted by casting
+its camera ray onto the scan mesh (embree; exact face id + barycentrics) and the views are
+fused per landmark with outlier rejection (:mod:`headprep.stages.lift`). Points are in
+iBUG order: 0-16 jaw line (dlib follows the 2D silhouette there: weak), 17-67 inner.
+
+Detection image: ``image = "auto"`` uses the unlit albedo when the scan has a texture or
+vertex colours and the lit render otherwise.
+
+Error codes:
+    E611 no view has a face (names the scan and the views tried).
+    E612 faces were found but no landmark ray hit the mesh where it faces the camera.
+    E613 the render output does not belong to this scan (id or mesh size differ).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import ClassVar, Literal
+
+import numpy as np
+from pydantic import Field
+
+from headprep import face2d
+from headprep.artifacts import load_npz, read_json, save_npz, write_json
+from headprep.errors import ContractError, StageError
+from headprep.geometry.cameras import project
+from headprep.geometry.raycast import MeshRaycaster
+from headprep.qa_images import CYAN, GREEN, RED, YELLOW, contact_sheet, draw_points, read_png, write_png
+from headprep.scan import UNIT_TO_M, Scan
+from headprep.stages import lift
+from headprep.stages.base import StageConfig, StageSpec
+
+LOG = logging.getLogger("headprep")
+STAGE_VERSION = 1
+N_LMK = 68
+INNER = np.arange(17, 68)  # iBUG inner points (brows, nose, eyes, mouth)
+ORANGE = (240, 150, 30)
+QA_TILE = 320  # px per view in qa_landmarks.png
 
 
 class Config(StageConfig):
-    """landmarks settings."""
+    """Landmark detection and lifting settings (defaults = the reference values)."""
+
+    upsample: int = Field(1, ge=0, le=3, description="dlib detector upsampling (1 finds faces >= ~40 px)")
+    score_threshold: float = Field(0.0, description="minimum dlib detector score of the kept (top) box")
+    image: Literal["auto", "lit", "unlit"] = Field(
+        "auto", description="render used for detection; auto = unlit if the scan has colours, else lit"
+    )
+    subpixel: int = Field(4, ge=1, le=8, description="crop upsampling for sub-pixel landmark positions")
+    max_angle_deg: float = Field(
+        75.0,
+        gt=0.0,
+        le=90.0,
+        description="a lift counts only where the surface faces the camera within this angle",
+    )
+    outlier_k: float = Field(
+        3.0, gt=0.0, description="outlier if farther than k x median distance to the median"
+    )
+    outlier_floor_m: float = Field(0.004, ge=0.0, description="never reject lifts closer than this (m)")
+    min_views: int = Field(1, ge=1, description="views needed for a valid landmark")
+    backoff_m: float = Field(
+        0.02, gt=0.0, description="re-projection ray starts this far in front of the point (m)"
+    )
+    hole_tol_m: float = Field(
+        0.01,
+        gt=0.0,
+        description="drop a lift whose depth differs from the median rendered "
+        "depth of its pixel window by more than this (m): its ray went through a hole",
+    )
+    hole_window_px: int = Field(8, ge=1, description="half size (px) of that window")
+
+
+@dataclass(frozen=True)
+class Output:
+    """68 landmarks of one scan: per-view 2D detections and the fused 3D points."""
+
+    VERSION: ClassVar[int] = 1
+    scan_id: str
+    unit: str  # the scan's unit; every length below is in it
+    view_names: tuple[str, ...]  # V view names (from render)
+    score: np.ndarray  # (V,) float64 dlib detector score of the kept box, NaN = no face
+    detected: np.ndarray  # (V,) bool
+    box: np.ndarray  # (V, 4) int64 face box (left, top, right, bottom) px, 0 = none
+    pts2d: np.ndarray  # (V, 68, 2) float64 iBUG points (u, v) px, pixel centres at integers; NaN = none
+    lift_ok: np.ndarray  # (V, 68) bool: ray hit the mesh facing the camera
+    lift_points: np.ndarray  # (V, 68, 3) float64 per-view lifts, scan frame, scan units; 0 = none
+    lmk3d: np.ndarray  # (68, 3) float64 fused surface points, scan frame, scan units; 0 = not valid
+    valid: np.ndarray  # (68,) bool
+    spread: np.ndarray  # (68,) float64 RMS distance of the inlier lifts to lmk3d, scan units
+    face_ids: np.ndarray  # (68,) int64 scan face of lmk3d, -1 = not valid
+    bary: np.ndarray  # (68, 3) float64 barycentrics of lmk3d on face_ids
+    used: np.ndarray  # (68, V) bool: views whose lift entered the fused point
+    qa_sheet: np.ndarray  # (H, W, 3) uint8 contact sheet (saved as qa_landmarks.png only)
+    image_kind: str = "unlit"  # "lit" or "unlit": which render dlib saw
+    warnings: tuple[str, ...] = ()
+
+    _ARRAYS: ClassVar[tuple[str, ...]] = (
+        "score",
+        "detected",
+        "box",
+        "pts2d",
+        "lift_ok",
+        "lift_points",
+        "lmk3d",
+        "valid",
+        "spread",
+        "face_ids",
+        "bary",
+        "used",
+    )
+
+    def __post_init__(self) -> None:
+        v = len(self.view_names)
+        want = {
+            "score": (np.float64, (v,)),
+            "detected": (np.bool_, (v,)),
+            "box": (np.int64, (v, 4)),
+            "pts2d": (np.float64, (v, N_LMK, 2)),
+            "lift_ok": (np.bool_, (v, N_LMK)),
+            "lift_points": (np.float64, (v, N_LMK, 3)),
+            "lmk3d": (np.float64, (N_LMK, 3)),
+            "valid": (np.bool_, (N_LMK,)),
+            "spread": (np.float64, (N_LMK,)),
+            "face_ids": (np.int64, (N_LMK,)),
+            "bary": (np.float64, (N_LMK, 3)),
+            "used": (np.bool_, (N_LMK, v)),
+        }
+        for name, (dtype, shape) in want.items():
+            arr = getattr(self, name)
+            if arr.dtype != dtype or arr.shape != shape:
+                raise ContractError(
+                    f"[E301] landmarks.Output.{name} of scan {self.scan_id!r}: expected "
+                    f"{np.dtype(dtype)} {shape}, got {arr.dtype} {arr.shape}"
+                )
+        if self.qa_sheet.dtype != np.uint8 or self.qa_sheet.ndim != 3:
+            raise ContractError(
+                f"[E301] landmarks.Output.qa_sheet of scan {self.scan_id!r}: expected uint8 HxWx3"
+            )
+        if not self.detected.any() or not self.valid.any():
+            raise ContractError(
+                f"[E301] landmarks.Output of scan {self.scan_id!r}: no detection / no valid point"
+            )
+        if (self.face_ids[self.valid] < 0).any() or (self.face_ids[~self.valid] != -1).any():
+            raise ContractError(
+                f"[E301] landmarks.Output.face_ids of scan {self.scan_id!r}: inconsistent with valid"
+            )
+        b = self.bary[self.valid]
+        if (b < -1e-6).any() or np.abs(b.sum(1) - 1.0).max() > 1e-6:
+            raise ContractError(f"[E301] landmarks.Output.bary of scan {self.scan_id!r}: not barycentric")
+        if not np.isfinite(self.lmk3d).all() or not np.isfinite(self.pts2d[self.detected]).all():
+            raise ContractError(f"[E301] landmarks.Output of scan {self.scan_id!r}: non-finite points")
+
+    @property
+    def inter_ocular(self) -> float:
+        """Outer inter-ocular distance |p36 - p45| in scan units (NaN if either is invalid)."""
+        if not (self.valid[36] and self.valid[45]):
+            return float("nan")
+        return float(np.linalg.norm(self.lmk3d[36] - self.lmk3d[45]))
+
+    def save(self, dir: Path) -> None:
+        """Write ``artifact.npz``, ``output.json`` and ``qa_landmarks.png`` into ``dir``."""
+        dir = Path(dir)
+        save_npz(dir / "artifact.npz", {k: getattr(self, k) for k in self._ARRAYS})
+        write_json(
+            dir / "output.json",
+            {
+                "scan_id": self.scan_id,
+                "unit": self.unit,
+                "view_names": list(self.view_names),
+                "image_kind": self.image_kind,
+                "warnings": list(self.warnings),
+                "version": self.VERSION,
+                "n_detected": int(self.detected.sum()),
+                "n_valid": int(self.valid.sum()),
+                "inter_ocular": self.inter_ocular if np.isfinite(self.inter_ocular) else None,
+                "frames": {
+                    "lmk3d": "scan frame, scan units",
+                    "pts2d": "pixels (u, v), centres at integers",
+                    "order": "iBUG 68 (0-16 jaw, 17-67 inner)",
+                },
+            },
+        )
+        write_png(dir / "qa_landmarks.png", self.qa_sheet)
+
+    @classmethod
+    def load(cls, dir: Path) -> Output:
+        dir = Path(dir)
+        arrays = load_npz(dir / "artifact.npz")
+        meta = read_json(dir / "output.json")
+        return cls(
+            scan_id=meta["scan_id"],
+            unit=meta["unit"],
+            view_names=tuple(meta["view_names"]),
+            image_kind=meta["image_kind"],
+            warnings=tuple(meta["warnings"]),
+            qa_sheet=read_png(dir / "qa_landmarks.png"),
+            **{k: arrays[k] for k in cls._ARRAYS},
+        )
+
+
+def _mask_box(mask: np.ndarray, pad: int) -> tuple[int, int, int, int]:
+    rows, cols = np.nonzero(mask)
+    h, w = mask.shape
+    return (
+        max(int(cols.min()) - pad, 0),
+        max(int(rows.min()) - pad, 0),
+        min(int(cols.max()) + pad + 1, w),
+        min(int(rows.max()) + pad + 1, h),
+    )
+
+
+def detect_views(images: np.ndarray, masks: np.ndarray, cfg: Config):
+    """dlib on every view: scores (V,), boxes (V, 4), points (V, 68, 2) (NaN = no face)."""
+    n = len(images)
+    score = np.full(n, np.nan)
+    box = np.zeros((n, 4), dtype=np.int64)
+    pts = np.full((n, N_LMK, 2), np.nan)
+    for v in range(n):
+        if not masks[v].any():
+            continue
+        x0, y0, x1, y1 = _mask_box(masks[v], pad=16)
+        det = face2d.detect(images[v, y0:y1, x0:x1], cfg.upsample, cfg.score_threshold)
+        if det is None or det.score < cfg.score_threshold:
+            continue
+        b = (det.box[0] + x0, det.box[1] + y0, det.box[2] + x0, det.box[3] + y0)
+        score[v], box[v] = det.score, b
+        pts[v] = face2d.landmarks68(images[v], b, cfg.subpixel)
+    return score, box, pts
+
+
+def _tiles(images, rend, detected, pts2d, fused: lift.Fused, tile: int):
+    """QA tiles (``tile`` px): dlib's points (yellow) and the fused 3D points re-projected
+    (cyan), drawn after resizing so they stay visible."""
+    from PIL import Image
+
+    for v in range(len(rend.view_names)):
+        k = tile / images.shape[2]
+        img = np.asarray(Image.fromarray(images[v]).resize((tile, tile), Image.BILINEAR))
+        if detected[v]:
+            img = draw_points(img, (pts2d[v] + 0.5) * k - 0.5, YELLOW, radius=1.6)
+        if fused.valid.any():
+            uv, _ = project(rend.K[v], rend.c2w[v], fused.points[fused.valid])
+            img = draw_points(img, (uv + 0.5) * k - 0.5, CYAN, radius=1.0)
+        yield img
+
+
+def run(
+    cfg: Config, inputs: dict[str, object], scan: Scan, *, rng: np.random.Generator, flame=None
+) -> Output:
+    """Detect, lift and fuse the 68 landmarks of one scan (deterministic; ``rng`` unused)."""
+    rend = inputs["render"]
+    if (
+        rend.scan_id != scan.scan_id
+        or rend.n_faces != len(scan.faces)
+        or rend.n_vertices != len(scan.vertices)
+    ):
+        raise StageError(
+            "E613",
+            f"scan {scan.scan_id!r}: render output is of scan {rend.scan_id!r} "
+            f"({rend.n_vertices} vertices, {rend.n_faces} faces), the scan has {len(scan.vertices)}, "
+            f"{len(scan.faces)}",
+            "rerun 'headprep render' for this scan (or use --force)",
+        )
+    use_lit = cfg.image == "lit" or (cfg.image == "auto" and rend.color_source == "none")
+    images = rend.rgb_lit if use_lit else rend.rgb_unlit
+    score, box, pts2d = detect_views(images, rend.mask, cfg)
+    detected = np.isfinite(score)
+    if not detected.any():
+        where = f" ({scan.source})" if scan.source else ""
+        raise StageError(
+            "E611",
+            f"scan {scan.scan_id!r}{where}: no face found in any of the {len(rend.view_names)} views tried"
+            f" ({', '.join(rend.view_names)}; up={rend.up}, forward={rend.forward} from "
+            f"{rend.axes_source}, unit={scan.unit})",
+            "check the scan's up/forward axes and unit in the manifest (or let render probe them), "
+            "and that the scan is a head with the face visible",
+        )
+    to_units = 1.0 / UNIT_TO_M[scan.unit]
+    caster = MeshRaycaster(scan.vertices, scan.faces)
+    depth = rend.depth.astype(np.float64) * to_units  # metres -> scan units
+    lifts = lift.lift_views(
+        caster,
+        rend.K,
+        rend.c2w,
+        np.nan_to_num(pts2d),
+        detected,
+        cfg.max_angle_deg,
+        depth=depth,
+        mask=rend.mask,
+        hole_tol=cfg.hole_tol_m * to_units,
+        window=cfg.hole_window_px,
+    )
+    fused = lift.fuse(
+        caster,
+        lifts,
+        cfg.outlier_k,
+        cfg.outlier_floor_m * to_units,
+        cfg.min_views,
+        cfg.backoff_m * to_units,
+    )
+    if not fused.valid.any():
+        raise StageError(
+            "E612",
+            f"scan {scan.scan_id!r}: faces found in {int(detected.sum())} views but no "
+            "landmark ray hit the mesh facing the camera",
+            "check that the render output is of this scan's geometry (rerun render)",
+        )
+    warnings = []
+    if (~fused.valid[INNER]).any():
+        warnings.append(f"{int((~fused.valid[INNER]).sum())} inner landmarks could not be lifted")
+    # Frame: green = view used by the fusion, orange = face found but unused, red = no face.
+    sheet = contact_sheet(
+        list(_tiles(images, rend, detected, pts2d, fused, QA_TILE)),
+        [
+            f"{n} " + (f"s={score[v]:.2f} used {int(fused.used[:, v].sum())}" if detected[v] else "no face")
+            for v, n in enumerate(rend.view_names)
+        ],
+        [
+            GREEN if fused.used[:, v].any() else (ORANGE if detected[v] else RED)
+            for v in range(len(rend.view_names))
+        ],
+        tile=QA_TILE,
+        cols=4,
+    )
+    return Output(
+        scan_id=scan.scan_id,
+        unit=scan.unit,
+        view_names=tuple(rend.view_names),
+        score=score,
+        detected=detected,
+        box=box,
+        pts2d=pts2d,
+        lift_ok=lifts.ok & detected[:, None],
+        lift_points=np.where(lifts.hit[..., None], lifts.points, 0.0),
+        lmk3d=fused.points,
+        valid=fused.valid,
+        spread=fused.spread,
+        face_ids=fused.face_id,
+        bary=fused.bary,
+        used=fused.used,
+        qa_sheet=sheet,
+        image_kind="lit" if use_lit else "unlit",
+        warnings=tuple(warnings),
+    )
+
+
+SPEC = StageSpec(
+    name="landmarks",
+    config_key="landmarks",
+    version=STAGE_VERSION,
+    upstream=("render",),
+    needs_flame=False,
+    output_cls=Output,
+    run=run,
+)

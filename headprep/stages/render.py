@@ -12,8 +12,9 @@ is the top ``head_height_m`` (converted to scan units with the scan's unit) of t
 along ``up``; the camera distance makes that region fill the frame (``margin``) at
 ``fov_deg``. Orientation: the manifest's ``up`` / ``forward`` when the scan has them;
 otherwise every perpendicular pair of +-x/+-y/+-z axes (24) is rendered frontally at
-``probe_size`` px and the pair where dlib's face detector scores highest is kept
-(``axes_source = "probe"``, scores in ``output.json``).
+``probe_size`` px and the pair where dlib's face detector scores highest, among those
+where the nose points at the camera, is kept (``axes_source = "probe"``, scores in
+``output.json``).
 
 Backends: see :mod:`headprep.render_backends` (``auto`` = pyrender when an OpenGL context
 can be made, else the embree ray caster).
@@ -51,21 +52,30 @@ class Config(StageConfig):
     """Render settings (defaults = the reference values)."""
 
     backend: Literal["auto", "pyrender", "embree"] = Field(
-        "auto", description="rasteriser: 'pyrender' (OpenGL: OSMesa, or EGL if PYOPENGL_PLATFORM=egl), "
-        "'embree' (ray caster, no GL), 'auto' (pyrender if a GL context can be made, else embree)")
+        "auto",
+        description="rasteriser: 'pyrender' (OpenGL: OSMesa, or EGL if PYOPENGL_PLATFORM=egl), "
+        "'embree' (ray caster, no GL), 'auto' (pyrender if a GL context can be made, else embree)",
+    )
     image_size: int = Field(512, ge=64, le=4096, description="square image size in pixels")
-    yaws_deg: tuple[float, ...] = Field((-30.0, -15.0, 0.0, 15.0, 30.0),
-                                        description="yaw angles (deg) of the pitch-0 ring; + = subject's left")
-    pitches_deg: tuple[float, ...] = Field((15.0, -15.0),
-                                           description="extra views at yaw 0 with these pitches (deg); + = above")
+    yaws_deg: tuple[float, ...] = Field(
+        (-30.0, -15.0, 0.0, 15.0, 30.0),
+        min_length=1,
+        description="yaw angles (deg) of the pitch-0 ring; + = subject's left",
+    )
+    pitches_deg: tuple[float, ...] = Field(
+        (15.0, -15.0), description="extra views at yaw 0 with these pitches (deg); + = above"
+    )
     fov_deg: float = Field(30.0, gt=5.0, lt=120.0, description="horizontal field of view (deg)")
     margin: float = Field(1.1, gt=0.5, description="frame half-width / half-size of the head region")
-    head_height_m: float = Field(0.30, gt=0.0, description="the head region: top part of the scan along up (m)")
+    head_height_m: float = Field(
+        0.30, gt=0.0, description="the head region: top part of the scan along up (m)"
+    )
     ambient: float = Field(0.35, ge=0.0, le=1.0, description="ambient share of the head-light shading")
     probe_size: int = Field(256, ge=64, description="image size (px) of the orientation probe renders")
     probe_upsample: int = Field(1, ge=0, le=3, description="dlib upsampling in the orientation probe")
-    compress: bool = Field(False, description="deflate artifact.npz (smaller, slower)",
-                           json_schema_extra={"cache": False})
+    compress: bool = Field(
+        False, description="deflate artifact.npz (smaller, slower)", json_schema_extra={"cache": False}
+    )
 
 
 @dataclass(frozen=True)
@@ -77,9 +87,10 @@ class Output:
     unit: str  # the scan's unit ("mm", "cm", "m"): camera centres below are in it
     rgb_lit: np.ndarray  # (V, S, S, 3) uint8, albedo under the camera head-light
     rgb_unlit: np.ndarray  # (V, S, S, 3) uint8, albedo (texture / vertex colours / grey 0.7)
-    depth: np.ndarray  # (V, S, S) float32, camera-frame z in METRES, 0 = background
+    depth: np.ndarray  # (V, S, S) float32, camera-frame z in METRES of the face_id/bary point, 0 = background
     normal: np.ndarray  # (V, S, S, 3) float32 unit normals, scan frame, towards the camera; 0 = none
-    mask: np.ndarray  # (V, S, S) bool, pixel covered by the scan
+    mask: np.ndarray  # (V, S, S) bool, pixel covered by the scan (pyrender: GL coverage; a few
+    #   silhouette pixels there have face_id -1 and the raster depth)
     face_id: np.ndarray  # (V, S, S) int32 scan face under the pixel centre, -1 = background
     bary: np.ndarray  # (V, S, S, 3) float32 barycentrics of the pixel-centre hit on face_id
     K: np.ndarray  # (V, 3, 3) float64 intrinsics, pixels, OpenCV (pixel centres at integers)
@@ -90,7 +101,7 @@ class Output:
     up: str  # scan axis that is up in the images, e.g. "+y"
     forward: str  # scan axis the face looks along, e.g. "+z"
     axes_source: str  # "manifest" or "probe"
-    probe_scores: dict = field(default_factory=dict)  # "up,forward" -> best dlib score (probe only)
+    probe_scores: dict = field(default_factory=dict)  # probe only: "up,forward" -> {"score", "nose_gap"}
     backend: str = "embree"  # backend used ("pyrender:osmesa", "pyrender:egl" or "embree")
     color_source: str = "none"  # "texture", "vertex_colors" or "none"
     n_vertices: int = 0  # of the scan rendered (landmarks checks it matches)
@@ -98,28 +109,64 @@ class Output:
     warnings: tuple[str, ...] = ()  # the Scan's load warnings plus this stage's
     compress: bool = False
 
-    _ARRAYS: ClassVar[tuple[str, ...]] = ("rgb_lit", "rgb_unlit", "depth", "normal", "mask", "face_id",
-                                          "bary", "K", "c2w", "yaw_deg", "pitch_deg")
-    _DTYPES: ClassVar[dict] = {"rgb_lit": np.uint8, "rgb_unlit": np.uint8, "depth": np.float32,
-                               "normal": np.float32, "mask": np.bool_, "face_id": np.int32, "bary": np.float32,
-                               "K": np.float64, "c2w": np.float64, "yaw_deg": np.float64, "pitch_deg": np.float64}
+    _ARRAYS: ClassVar[tuple[str, ...]] = (
+        "rgb_lit",
+        "rgb_unlit",
+        "depth",
+        "normal",
+        "mask",
+        "face_id",
+        "bary",
+        "K",
+        "c2w",
+        "yaw_deg",
+        "pitch_deg",
+    )
+    _DTYPES: ClassVar[dict] = {
+        "rgb_lit": np.uint8,
+        "rgb_unlit": np.uint8,
+        "depth": np.float32,
+        "normal": np.float32,
+        "mask": np.bool_,
+        "face_id": np.int32,
+        "bary": np.float32,
+        "K": np.float64,
+        "c2w": np.float64,
+        "yaw_deg": np.float64,
+        "pitch_deg": np.float64,
+    }
 
     def __post_init__(self) -> None:
         v = len(self.view_names)
         s = self.rgb_lit.shape[1] if self.rgb_lit.ndim == 4 else -1
-        shapes = {"rgb_lit": (v, s, s, 3), "rgb_unlit": (v, s, s, 3), "depth": (v, s, s), "normal": (v, s, s, 3),
-                  "mask": (v, s, s), "face_id": (v, s, s), "bary": (v, s, s, 3), "K": (v, 3, 3), "c2w": (v, 4, 4),
-                  "yaw_deg": (v,), "pitch_deg": (v,)}
+        shapes = {
+            "rgb_lit": (v, s, s, 3),
+            "rgb_unlit": (v, s, s, 3),
+            "depth": (v, s, s),
+            "normal": (v, s, s, 3),
+            "mask": (v, s, s),
+            "face_id": (v, s, s),
+            "bary": (v, s, s, 3),
+            "K": (v, 3, 3),
+            "c2w": (v, 4, 4),
+            "yaw_deg": (v,),
+            "pitch_deg": (v,),
+        }
         for name in self._ARRAYS:
             arr = getattr(self, name)
             if arr.dtype != self._DTYPES[name] or arr.shape != shapes[name]:
-                raise ContractError(f"[E301] render.Output.{name} of scan {self.scan_id!r}: expected "
-                                    f"{np.dtype(self._DTYPES[name])} {shapes[name]}, got {arr.dtype} {arr.shape}")
+                raise ContractError(
+                    f"[E301] render.Output.{name} of scan {self.scan_id!r}: expected "
+                    f"{np.dtype(self._DTYPES[name])} {shapes[name]}, got {arr.dtype} {arr.shape}"
+                )
         if (self.face_id < -1).any() or (self.face_id >= max(self.n_faces, 1)).any():
-            raise ContractError(f"[E301] render.Output.face_id of scan {self.scan_id!r}: ids outside "
-                                f"[-1, {self.n_faces})")
+            raise ContractError(
+                f"[E301] render.Output.face_id of scan {self.scan_id!r}: ids outside [-1, {self.n_faces})"
+            )
         if (self.depth < 0).any() or not np.isfinite(self.depth).all():
-            raise ContractError(f"[E301] render.Output.depth of scan {self.scan_id!r}: negative or non-finite")
+            raise ContractError(
+                f"[E301] render.Output.depth of scan {self.scan_id!r}: negative or non-finite"
+            )
         if ((self.face_id >= 0) & ~self.mask).any():
             raise ContractError(f"[E301] render.Output of scan {self.scan_id!r}: face ids outside the mask")
 
@@ -127,28 +174,63 @@ class Output:
         """Write ``artifact.npz``, ``output.json`` and ``qa_render.png`` into ``dir``."""
         dir = Path(dir)
         save_npz(dir / "artifact.npz", {k: getattr(self, k) for k in self._ARRAYS}, compress=self.compress)
-        meta = {k: getattr(self, k) for k in ("scan_id", "unit", "up", "forward", "axes_source", "backend",
-                                              "color_source", "n_vertices", "n_faces", "compress")}
-        meta.update(view_names=list(self.view_names), probe_scores=self.probe_scores,
-                    warnings=list(self.warnings), version=self.VERSION,
-                    frames={"depth": "camera-frame z, metres", "normal": "scan frame",
-                            "c2w": "OpenCV camera (x right, y down, z forward) to scan frame, scan units",
-                            "K": "pixels, pixel centres at integer coordinates"})
+        meta = {
+            k: getattr(self, k)
+            for k in (
+                "scan_id",
+                "unit",
+                "up",
+                "forward",
+                "axes_source",
+                "backend",
+                "color_source",
+                "n_vertices",
+                "n_faces",
+                "compress",
+            )
+        }
+        meta.update(
+            view_names=list(self.view_names),
+            probe_scores=self.probe_scores,
+            warnings=list(self.warnings),
+            version=self.VERSION,
+            frames={
+                "depth": "camera-frame z, metres",
+                "normal": "scan frame",
+                "c2w": "OpenCV camera (x right, y down, z forward) to scan frame, scan units",
+                "K": "pixels, pixel centres at integer coordinates",
+            },
+        )
         write_json(dir / "output.json", meta)
         labels = [f"{n} lit" for n in self.view_names] + [f"{n} unlit" for n in self.view_names]
-        write_png(dir / "qa_render.png", contact_sheet(list(self.rgb_lit) + list(self.rgb_unlit), labels,
-                                                       cols=len(self.view_names), tile=192))
+        write_png(
+            dir / "qa_render.png",
+            contact_sheet(
+                list(self.rgb_lit) + list(self.rgb_unlit), labels, cols=len(self.view_names), tile=192
+            ),
+        )
 
     @classmethod
     def load(cls, dir: Path) -> Output:
         dir = Path(dir)
         arrays = load_npz(dir / "artifact.npz")
         meta = read_json(dir / "output.json")
-        return cls(scan_id=meta["scan_id"], unit=meta["unit"], view_names=tuple(meta["view_names"]),
-                   up=meta["up"], forward=meta["forward"], axes_source=meta["axes_source"],
-                   probe_scores=meta["probe_scores"], backend=meta["backend"], color_source=meta["color_source"],
-                   n_vertices=meta["n_vertices"], n_faces=meta["n_faces"], warnings=tuple(meta["warnings"]),
-                   compress=meta["compress"], **{k: arrays[k] for k in cls._ARRAYS})
+        return cls(
+            scan_id=meta["scan_id"],
+            unit=meta["unit"],
+            view_names=tuple(meta["view_names"]),
+            up=meta["up"],
+            forward=meta["forward"],
+            axes_source=meta["axes_source"],
+            probe_scores=meta["probe_scores"],
+            backend=meta["backend"],
+            color_source=meta["color_source"],
+            n_vertices=meta["n_vertices"],
+            n_faces=meta["n_faces"],
+            warnings=tuple(meta["warnings"]),
+            compress=meta["compress"],
+            **{k: arrays[k] for k in cls._ARRAYS},
+        )
 
 
 @dataclass(frozen=True)
@@ -181,8 +263,12 @@ def frame_head(scan: Scan, up: str, forward: str, cfg: Config) -> Framing:
 def view_cameras(fr: Framing, cfg: Config, size: int, views: list[tuple[str, float, float]]):
     """K (V, 3, 3) and c2w (V, 4, 4) for (name, yaw, pitch) views."""
     K = cameras.intrinsics(cameras.focal_from_fov(cfg.fov_deg, size), size, size)
-    c2w = [cameras.look_at(fr.target + fr.distance * cameras.orbit_direction(fr.up, fr.forward, y, p),
-                           fr.target, fr.up) for _, y, p in views]
+    c2w = [
+        cameras.look_at(
+            fr.target + fr.distance * cameras.orbit_direction(fr.up, fr.forward, y, p), fr.target, fr.up
+        )
+        for _, y, p in views
+    ]
     return np.repeat(K[None], len(views), axis=0), np.stack(c2w)
 
 
@@ -199,35 +285,56 @@ def candidate_axes(up: str | None, forward: str | None) -> list[tuple[str, str]]
 
 
 def probe_orientation(scan: Scan, backend, cfg: Config) -> tuple[str, str, dict]:
-    """Render the frontal view of every candidate axis pair and keep dlib's best."""
+    """Render the frontal view of every candidate axis pair and keep the best face.
+
+    A face seen from behind through an open scan (the hollow-face illusion) also fires
+    dlib, so a candidate counts as frontal only when the nose tip (iBUG 30) is nearer to
+    the camera than the outer eye corners (36, 45). Frontal candidates rank first, then by
+    detector score. Returns (up, forward, {"up,forward": {"score", "nose_gap"}}) with
+    ``nose_gap`` = eye-corner depth - nose depth in scan units (> 0: nose towards the
+    camera), None where no face was found.
+    """
     from headprep import face2d
 
-    scores: dict[str, float] = {}
-    best, best_score = None, -np.inf
+    found: dict[str, dict] = {}
+    best, best_key = None, (False, -np.inf)
     use_lit = backend.sd.color_source == "none"
     for up, fwd in candidate_axes(scan.up, scan.forward):
         fr = frame_head(scan, up, fwd, cfg)
         K, c2w = view_cameras(fr, cfg, cfg.probe_size, [("probe", 0.0, 0.0)])
         buf = backend.render(K[0], c2w[0], cfg.probe_size, cfg.probe_size, cfg.ambient)
-        det = face2d.detect(buf.lit if use_lit else buf.albedo, cfg.probe_upsample, -0.5)
-        score = det.score if det is not None else -np.inf
-        scores[f"{up},{fwd}"] = float(score) if np.isfinite(score) else None
-        if score > best_score:
-            best, best_score = (up, fwd), score
+        img = buf.lit if use_lit else buf.albedo
+        det = face2d.detect(img, cfg.probe_upsample, -0.5)
+        entry = {"score": None, "nose_gap": None}
+        key = (False, -np.inf)
+        if det is not None:
+            pts = face2d.landmarks68(img, det.box, subpixel=1)
+            px = np.clip(np.rint(pts[[30, 36, 45]]).astype(np.int64), 0, cfg.probe_size - 1)
+            z = buf.depth[px[:, 1], px[:, 0]]
+            gap = float(0.5 * (z[1] + z[2]) - z[0]) if (z > 0).all() else None
+            entry = {"score": det.score, "nose_gap": gap}
+            key = (gap is not None and gap > 0, det.score)
+        found[f"{up},{fwd}"] = entry
+        if key > best_key:
+            best, best_key = (up, fwd), key
     if best is None:
-        return "+y", "+z", scores
-    return best[0], best[1], scores
+        return "+y", "+z", found
+    return best[0], best[1], found
 
 
-def run(cfg: Config, inputs: dict[str, object], scan: Scan, *, rng: np.random.Generator,
-        flame=None) -> Output:
+def run(
+    cfg: Config, inputs: dict[str, object], scan: Scan, *, rng: np.random.Generator, flame=None
+) -> Output:
     """Render the view ring of one scan (deterministic: ``rng`` is unused)."""
     sd = rb.SceneData(scan)
     try:
         backend = rb.make_backend(sd, cfg.backend)
     except RuntimeError as exc:
-        raise StageError("E610", f"scan {scan.scan_id!r}: render backend 'pyrender' unavailable: {exc}",
-                         "install libosmesa6 (or set PYOPENGL_PLATFORM=egl), or use render.backend=embree") from exc
+        raise StageError(
+            "E610",
+            f"scan {scan.scan_id!r}: render backend 'pyrender' unavailable: {exc}",
+            "install libosmesa6 (or set PYOPENGL_PLATFORM=egl), or use render.backend=embree",
+        ) from exc
     warnings = list(scan.warnings)
     try:
         if scan.up is not None and scan.forward is not None:
@@ -235,9 +342,11 @@ def run(cfg: Config, inputs: dict[str, object], scan: Scan, *, rng: np.random.Ge
         else:
             up, forward, scores = probe_orientation(scan, backend, cfg)
             source = "probe"
-            if all(s is None for s in scores.values()):
-                warnings.append(f"orientation probe found no face in {len(scores)} axis pairs; "
-                                f"assumed up={up} forward={forward}")
+            if all(e["score"] is None for e in scores.values()):
+                warnings.append(
+                    f"orientation probe found no face in {len(scores)} axis pairs; "
+                    f"assumed up={up} forward={forward}"
+                )
             LOG.info("render %s: probe chose up=%s forward=%s", scan.scan_id, up, forward)
         if sd.color_source == "none":
             warnings.append("scan has neither texture nor vertex colours: rendered with lit shading only")
@@ -245,25 +354,67 @@ def run(cfg: Config, inputs: dict[str, object], scan: Scan, *, rng: np.random.Ge
         views = default_views(cfg)
         size = cfg.image_size
         K, c2w = view_cameras(fr, cfg, size, views)
-        bufs = [backend.render(K[i], c2w[i], size, size, cfg.ambient) for i in range(len(views))]
+        n = len(views)
+        # The stage's arrays, filled in place view by view (no per-view copies).
+        arrays = {
+            "rgb_unlit": np.zeros((n, size, size, 3), dtype=np.uint8),
+            "rgb_lit": np.zeros((n, size, size, 3), dtype=np.uint8),
+            "depth": np.zeros((n, size, size), dtype=np.float32),
+            "mask": np.zeros((n, size, size), dtype=bool),
+            "face_id": np.full((n, size, size), -1, dtype=np.int32),
+            "bary": np.zeros((n, size, size, 3), dtype=np.float32),
+            "normal": np.zeros((n, size, size, 3), dtype=np.float32),
+        }
+        for i in range(n):
+            out = rb.ViewBuffers(
+                arrays["rgb_unlit"][i],
+                arrays["rgb_lit"][i],
+                np.zeros((size, size)),
+                arrays["mask"][i],
+                arrays["face_id"][i],
+                arrays["bary"][i],
+                arrays["normal"][i],
+            )
+            backend.render(K[i], c2w[i], size, size, cfg.ambient, out=out)
+            arrays["depth"][i] = out.depth * scan.unit_to_m  # scan units -> metres
     finally:
         backend.close()
-    if not any(b.mask.any() for b in bufs):
-        raise StageError("E614", f"scan {scan.scan_id!r} ({scan.source}): nothing visible in any of the "
-                         f"{len(views)} views", "check the scan's unit and that the file holds the head")
+    if not arrays["mask"].any():
+        raise StageError(
+            "E614",
+            f"scan {scan.scan_id!r}{f' ({scan.source})' if scan.source else ''}: nothing visible in any of "
+            f"the {len(views)} views",
+            "check the scan's unit and that the file holds the head",
+        )
     name = backend.name if backend.name == "embree" else f"pyrender:{rb.gl_platform()}"
     return Output(
-        scan_id=scan.scan_id, unit=scan.unit,
-        rgb_lit=np.stack([b.lit for b in bufs]), rgb_unlit=np.stack([b.albedo for b in bufs]),
-        depth=np.stack([b.depth * scan.unit_to_m for b in bufs]).astype(np.float32),
-        normal=np.stack([b.normal for b in bufs]), mask=np.stack([b.mask for b in bufs]),
-        face_id=np.stack([b.face_id for b in bufs]), bary=np.stack([b.bary for b in bufs]),
-        K=K, c2w=c2w, yaw_deg=np.array([v[1] for v in views]), pitch_deg=np.array([v[2] for v in views]),
-        view_names=tuple(v[0] for v in views), up=up, forward=forward, axes_source=source,
-        probe_scores=scores, backend=name, color_source=sd.color_source,
-        n_vertices=len(scan.vertices), n_faces=len(scan.faces), warnings=tuple(warnings), compress=cfg.compress,
+        scan_id=scan.scan_id,
+        unit=scan.unit,
+        **arrays,
+        K=K,
+        c2w=c2w,
+        yaw_deg=np.array([v[1] for v in views]),
+        pitch_deg=np.array([v[2] for v in views]),
+        view_names=tuple(v[0] for v in views),
+        up=up,
+        forward=forward,
+        axes_source=source,
+        probe_scores=scores,
+        backend=name,
+        color_source=sd.color_source,
+        n_vertices=len(scan.vertices),
+        n_faces=len(scan.faces),
+        warnings=tuple(warnings),
+        compress=cfg.compress,
     )
 
 
-SPEC = StageSpec(name="render", config_key="render", version=STAGE_VERSION, upstream=(), needs_flame=False,
-                 output_cls=Output, run=run)
+SPEC = StageSpec(
+    name="render",
+    config_key="render",
+    version=STAGE_VERSION,
+    upstream=(),
+    needs_flame=False,
+    output_cls=Output,
+    run=run,
+)
