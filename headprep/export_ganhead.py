@@ -118,8 +118,8 @@ def _flame6_vertices(flame, pose: np.ndarray, betas: np.ndarray, transl: np.ndar
 def train_to_export(fit_out, flame, params: dict[str, np.ndarray]) -> np.ndarray:
     """4x4 rigid map ``M`` from headprep's training frame to the pkl's GANHead frame."""
     T_f2t = flame_to_train(flame.v_template)
-    R_fit = Rotation.from_rotvec(np.asarray(fit_out.global_orient, dtype=np.float64).reshape(3)).as_matrix()
-    R_pkl = Rotation.from_rotvec(params["pose"][:3]).as_matrix()
+    R_fit = Rotation.from_rotvec(np.array(fit_out.global_orient, dtype=np.float64).reshape(3)).as_matrix()
+    R_pkl = Rotation.from_rotvec(np.array(params["pose"][:3], dtype=np.float64)).as_matrix()
     R_rel = R_pkl @ R_fit.T
     fit_pose = np.concatenate(
         [

@@ -112,8 +112,9 @@ def robust_similarity(
     w = np.ones(n) if weights is None else np.asarray(weights, dtype=np.float64)
     inliers = np.ones(n, dtype=bool)
     s, R, t = umeyama(src, dst, w, scale)
-    it = 1
-    for it in range(1, max_iter + 1):
+    rounds = 0
+    for _ in range(max_iter):
+        rounds += 1
         res = np.linalg.norm(s * src @ R.T + t - dst, axis=1)
         med = float(np.median(res[inliers]))
         new = res <= trim * max(med, 1e-12)
@@ -126,4 +127,4 @@ def robust_similarity(
         s, R, t = umeyama(src[inliers], dst[inliers], w[inliers], scale)
     res = np.linalg.norm(s * src @ R.T + t - dst, axis=1)
     rms = float(np.sqrt(np.mean(res[inliers] ** 2)))
-    return Similarity(s, R, t, inliers, rms, it)
+    return Similarity(s, R, t, inliers, rms, rounds)

@@ -117,20 +117,24 @@ def sample_scan(
         center: (3,) crop-sphere centre, FLAME frame.
         radius: crop-sphere radius, metres.
         plane: (origin, unit normal toward the head) of the neck boundary plane or None;
-            faces further than ``plane_margin`` below it are not sampled (shoulders).
+            faces with a vertex further than ``plane_margin`` below it are not sampled
+            (shoulders), nor faces with a vertex outside the crop sphere.
         plane_margin: metres.
         n: number of samples.
         rng: sampler.
     """
     v = vertices @ T[:3, :3].T + T[:3, 3]
-    vn = igl.per_vertex_normals(np.ascontiguousarray(v), np.ascontiguousarray(faces, dtype=np.int64))
-    tri = v[faces]  # (F, 3, 3)
-    centroid = tri.mean(axis=1)
-    keep = np.linalg.norm(centroid - center, axis=1) <= radius
+    inside = np.linalg.norm(v - center, axis=1) <= radius
     if plane is not None:
-        keep &= (centroid - plane[0]) @ plane[1] >= -plane_margin
+        inside &= (v - plane[0]) @ plane[1] >= -plane_margin
+    faces = np.asarray(faces, dtype=np.int64)
+    faces = faces[inside[faces].all(axis=1)]  # crop first: big scans are mostly hair and shoulders
+    if len(faces) == 0:
+        return ScanCloud(np.zeros((0, 3)), np.zeros((0, 3)), cKDTree(np.zeros((1, 3))))
+    vn = igl.per_vertex_normals(np.ascontiguousarray(v), np.ascontiguousarray(faces))
+    tri = v[faces]  # (F, 3, 3)
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    area = np.where(keep & np.isfinite(area), area, 0.0)
+    area = np.where(np.isfinite(area), area, 0.0)
     total = area.sum()
     if not total > 0:
         return ScanCloud(np.zeros((0, 3)), np.zeros((0, 3)), cKDTree(np.zeros((1, 3))))
@@ -172,7 +176,9 @@ def closest_on_mesh(points: np.ndarray, V: np.ndarray, F: np.ndarray) -> Closest
     )
     tri = V[F[fid]]
     bary = igl.barycentric_coordinates(
-        np.ascontiguousarray(C), np.ascontiguousarray(tri[:, 0]), np.ascontiguousarray(tri[:, 1]),
+        np.ascontiguousarray(C),
+        np.ascontiguousarray(tri[:, 0]),
+        np.ascontiguousarray(tri[:, 1]),
         np.ascontiguousarray(tri[:, 2]),
     )
     # The closest point lies on the triangle: clean rounding so the weights are convex.
@@ -181,7 +187,9 @@ def closest_on_mesh(points: np.ndarray, V: np.ndarray, F: np.ndarray) -> Closest
     return Closest(np.sqrt(np.maximum(sq, 0.0)), fid, bary, C)
 
 
-def neck_plane(V: np.ndarray, ring: np.ndarray, head_point: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+def neck_plane(
+    V: np.ndarray, ring: np.ndarray, head_point: np.ndarray
+) -> tuple[np.ndarray, np.ndarray] | None:
     """Least-squares plane through the neck boundary ring, normal pointing toward the head."""
     if len(ring) < 3:
         return None
@@ -222,8 +230,11 @@ def gate_s2m(
     """
     fn = face_normals[closest.face]
     cos = np.einsum("nd,nd->n", fn, cloud.normals)
-    cos_lim = np.where(regions.lips[closest.face], np.cos(np.radians(gate.lips_normal_deg)),
-                       np.cos(np.radians(gate.max_normal_deg)))
+    cos_lim = np.where(
+        regions.lips[closest.face],
+        np.cos(np.radians(gate.lips_normal_deg)),
+        np.cos(np.radians(gate.max_normal_deg)),
+    )
     keep = closest.dist <= gate.distance
     keep &= cos >= cos_lim
     keep &= ~regions.excluded[closest.face]

@@ -8,15 +8,14 @@ scale is only freed when the scan's unit is unknown (it multiplies about the FLA
 Jacobian: the blend coefficients enter linearly for a fixed pose, so their block is
 analytic, ``dv/dc = M_v S_v + sum_k w_vk dtA_k/dJ . (J_reg S)`` with ``M_v`` the blended
 rotation of vertex v and ``tA_k`` the rest-pose-removed joint translations; the 15 pose
-values go through forward-mode AD (``torch.func.jacfwd``) of the LBS with the shape held
-fixed. One Jacobian of a 5023-vertex FLAME costs about 50 ms on one CPU thread.
+values use closed-form derivatives of Rodrigues' formula and of the 5-joint kinematic chain
+(:func:`pose_kinematics`), pushed through the skinning and the pose correctives.
 """
 
 from __future__ import annotations
 
 import numpy as np
 import torch
-from torch.func import jacfwd
 
 from headprep.flame.lbs import batch_rigid_transform, batch_rodrigues, pose_feature
 from headprep.flame.model import POSE_NAMES, FlameLayer, FlameParams
@@ -28,8 +27,17 @@ class ParamLayout:
     """Named slices of the flat fitting vector."""
 
     def __init__(self, n_shape: int, n_expr: int):
-        sizes = [("global_orient", 3), ("transl", 3), ("betas", n_shape), ("expression", n_expr),
-                 ("neck_pose", 3), ("jaw_pose", 3), ("leye_pose", 3), ("reye_pose", 3), ("log_scale", 1)]
+        sizes = [
+            ("global_orient", 3),
+            ("transl", 3),
+            ("betas", n_shape),
+            ("expression", n_expr),
+            ("neck_pose", 3),
+            ("jaw_pose", 3),
+            ("leye_pose", 3),
+            ("reye_pose", 3),
+            ("log_scale", 1),
+        ]
         self.slices: dict[str, slice] = {}
         start = 0
         for name, n in sizes:
@@ -59,6 +67,7 @@ class FlameJacobian:
         self._S = layer.shapedirs  # (V, 3, K)
         self._JS = torch.einsum("jv,vdk->jdk", layer.J_regressor, layer.shapedirs)  # (J, 3, K)
         self._J0 = layer.J_regressor @ layer.v_template  # (J, 3)
+        self._parents = layer.parents.numpy()
 
     def _split(self, x: np.ndarray):
         L = self.layout
@@ -68,14 +77,15 @@ class FlameJacobian:
         return coeffs, pose, xt[L.slices["transl"]], float(x[L.slices["log_scale"]][0])
 
     def _skin(self, pose: torch.Tensor, v_shaped: torch.Tensor, joints: torch.Tensor):
-        """LBS of a fixed shaped template (V, 3) for one pose (15,) -> (V, 3), A (J, 4, 4)."""
+        """LBS of a fixed shaped template (V, 3) for one pose (15,) -> vertices (V, 3), A (J, 4, 4),
+        the pose-corrected template v_posed (V, 3)."""
         ly = self.layer
         rot = batch_rodrigues(pose.reshape(-1, 3)).reshape(1, -1, 3, 3)
         v_posed = v_shaped[None] + (pose_feature(rot) @ ly.posedirs).reshape(1, -1, 3)
         _, A = batch_rigid_transform(rot, joints[None], ly.parents)
         T = torch.einsum("vj,bjmn->bvmn", ly.weights, A)
         verts = (T[:, :, :3, :3] @ v_posed[..., None])[..., 0] + T[:, :, :3, 3]
-        return verts[0], A[0], rot
+        return verts[0], A[0], v_posed[0]
 
     def vertices(self, x: np.ndarray) -> np.ndarray:
         """(V, 3) model points ``exp(log_scale) (FLAME + transl)``."""
@@ -92,23 +102,104 @@ class FlameJacobian:
         coeffs, pose, transl, log_s = self._split(x)
         v_shaped = ly.v_template + self._S @ coeffs
         joints = self._J0 + self._JS @ coeffs
-        verts, A, rot = self._skin(pose, v_shaped, joints)
+        verts, A, v_posed = self._skin(pose, v_shaped, joints)
         V = verts.shape[0]
-        full = torch.zeros(V, 3, L.size, dtype=torch.float64)
-        # pose: forward-mode AD through Rodrigues, pose correctives and kinematics
-        jp = jacfwd(lambda p: self._skin(p, v_shaped, joints)[0])(pose)  # (V, 3, 15)
-        for i, name in enumerate(POSE_NAMES):
-            full[:, :, L.slices[name]] = jp[:, :, 3 * i : 3 * i + 3]
-        # coefficients: M_v S_v + sum_k w_vk dtA_k/dc
-        dtA = jacfwd(lambda j: batch_rigid_transform(rot, j[None], ly.parents)[1][0, :, :3, 3])(joints)
-        dtA_dc = torch.einsum("iajd,jdk->iak", dtA, self._JS)  # (J, 3, K)
-        M = torch.einsum("vj,jab->vab", ly.weights, A[:, :3, :3])
-        jc = torch.einsum("vab,vbk->vak", M, self._S) + torch.einsum("vj,jak->vak", ly.weights, dtA_dc)
-        full[:, :, L.slices["betas"]] = jc[:, :, : L.n_shape]
-        full[:, :, L.slices["expression"]] = jc[:, :, L.n_shape :]
-        full[:, :, L.slices["transl"]] = torch.eye(3, dtype=torch.float64)
+        index = np.arange(L.size)
+        needed = [n for n in L.slices if np.isin(index[L.slices[n]], active).any()]
+        M = torch.einsum("vj,jab->vab", ly.weights, A[:, :3, :3])  # blended rotation per vertex
+        kin = pose_kinematics(pose.numpy(), joints.numpy(), self._parents)
+        blocks: dict[str, torch.Tensor] = {}
+        if set(needed) & set(POSE_NAMES):
+            dA = torch.as_tensor(kin.dA)  # (J, 15, 3, 4)
+            # skinning: sum_k w_vk (dR_k v_posed + dt_k); correctives: M_v (P_v dfeat)
+            jp = torch.einsum("vk,kpab,vb->vap", ly.weights, dA[..., :3], v_posed)
+            jp += torch.einsum("vk,kpa->vap", ly.weights, dA[..., 3])
+            dposed = (torch.as_tensor(kin.dfeat) @ ly.posedirs).reshape(15, V, 3)
+            jp += torch.einsum("vab,pvb->vap", M, dposed)
+            for i, name in enumerate(POSE_NAMES):
+                blocks[name] = jp[:, :, 3 * i : 3 * i + 3]
+        if set(needed) & {"betas", "expression"}:
+            # coefficients enter linearly: M_v S_v + sum_k w_vk (dtA_k/dJ) (J_reg S)
+            dtA_dc = torch.einsum("iajd,jdk->iak", torch.as_tensor(kin.dtA_dJ), self._JS)  # (J, 3, K)
+            jc = torch.bmm(M, self._S) + torch.einsum("vj,jak->vak", ly.weights, dtA_dc)
+            blocks["betas"], blocks["expression"] = jc[:, :, : L.n_shape], jc[:, :, L.n_shape :]
+        blocks["transl"] = torch.eye(3, dtype=torch.float64).expand(V, 3, 3)
         scale = float(np.exp(log_s))
         pts = scale * (verts + transl)
-        full *= scale
-        full[:, :, L.slices["log_scale"]] = pts[:, :, None]
-        return pts.numpy(), full[:, :, torch.as_tensor(active)].numpy()
+        blocks["log_scale"] = pts[:, :, None]
+        jac = torch.cat([blocks[n] for n in needed], dim=2)
+        if scale != 1.0:
+            jac[:, :, [n != "log_scale" for n in needed for _ in index[L.slices[n]]]] *= scale
+        cover = np.concatenate([index[L.slices[n]] for n in needed])
+        if not np.array_equal(cover, active):
+            jac = jac[:, :, torch.as_tensor(np.searchsorted(cover, active))]
+        return pts.numpy(), jac.numpy()
+
+
+def rodrigues_derivative(r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """R = exp([r]_x) (3, 3) and dR (3, 3, 3) with dR[i] = dR/dr_i (Gallego and Yezzi 2015:
+    dR/dr_i = (r_i [r]_x + [r x (I - R) e_i]_x) R / |r|^2; [e_i]_x at r = 0)."""
+    theta = float(np.linalg.norm(r))
+    if theta < 1e-12:
+        return np.eye(3), np.stack([_skew(e) for e in np.eye(3)])
+    K = _skew(r / theta)
+    R = np.eye(3) + np.sin(theta) * K + (1 - np.cos(theta)) * K @ K
+    S = _skew(r)
+    dR = np.stack([(r[i] * S + _skew(np.cross(r, (np.eye(3) - R)[:, i]))) @ R / theta**2 for i in range(3)])
+    return R, dR
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+class _Kinematics:
+    """Pose derivatives of the FLAME kinematic chain (J = 5 joints, P = 15 pose values).
+
+    Attributes:
+        dA: (J, P, 3, 4) derivatives of the rest-removed transforms A_k = G_k [I | -J_k].
+        dfeat: (P, 36) derivatives of the pose feature (R_k - I), k = 1..4, row-major.
+        dtA_dJ: (J, 3, J, 3) derivative of A_k's translation w.r.t. the rest joints (pose fixed).
+    """
+
+    def __init__(self, dA, dfeat, dtA_dJ):
+        self.dA, self.dfeat, self.dtA_dJ = dA, dfeat, dtA_dJ
+
+
+def pose_kinematics(pose: np.ndarray, joints: np.ndarray, parents: np.ndarray) -> _Kinematics:
+    """Closed-form derivatives of forward kinematics (G_k = G_parent [R_k | J_k - J_parent])."""
+    n = len(parents)
+    P = 3 * n
+    Rs, dRs = zip(*(rodrigues_derivative(pose[3 * k : 3 * k + 3]) for k in range(n)))
+    G = np.zeros((n, 4, 4))
+    dG = np.zeros((n, P, 4, 4))
+    for k in range(n):
+        local = np.eye(4)
+        local[:3, :3] = Rs[k]
+        local[:3, 3] = joints[k] - (joints[parents[k]] if k else 0.0)
+        dlocal = np.zeros((P, 4, 4))
+        dlocal[3 * k : 3 * k + 3, :3, :3] = dRs[k]
+        if k == 0:
+            G[k], dG[k] = local, dlocal
+        else:
+            p = parents[k]
+            G[k] = G[p] @ local
+            dG[k] = dG[p] @ local + G[p] @ dlocal
+    dA = np.zeros((n, P, 3, 4))
+    dA[..., :3] = dG[:, :, :3, :3]
+    dA[..., 3] = dG[:, :, :3, 3] - np.einsum("kpab,kb->kpa", dG[:, :, :3, :3], joints)
+    dfeat = np.zeros((P, 9 * (n - 1)))
+    for k in range(1, n):
+        dfeat[3 * k : 3 * k + 3, 9 * (k - 1) : 9 * k] = dRs[k].reshape(3, 9)
+    # posed joint k = RG_parent (J_k - J_parent) + posed joint parent; tA_k = posed_k - RG_k J_k
+    dpos = np.zeros((n, 3, n, 3))
+    dpos[0, :, 0, :] = np.eye(3)
+    for k in range(1, n):
+        p = parents[k]
+        dpos[k] = dpos[p]
+        dpos[k, :, k, :] += G[p, :3, :3]
+        dpos[k, :, p, :] -= G[p, :3, :3]
+    dtA_dJ = dpos.copy()
+    for k in range(n):
+        dtA_dJ[k, :, k, :] -= G[k, :3, :3]
+    return _Kinematics(dA, dfeat, dtA_dJ)

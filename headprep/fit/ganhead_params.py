@@ -56,7 +56,7 @@ def ganhead_to_scan(scan, points: np.ndarray) -> np.ndarray:
 
 def _root_joint(flame: FlameModel, betas: np.ndarray, expression: np.ndarray) -> np.ndarray:
     layer = flame.layer(n_shape=len(betas), n_expr=len(expression))
-    t = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float64))[None]  # noqa: E731
+    t = lambda a: torch.as_tensor(np.array(a, dtype=np.float64))[None]  # noqa: E731
     return layer.rest_joints(t(betas), t(expression))[0, 0].numpy()
 
 
@@ -73,9 +73,10 @@ def to_ganhead(output, flame: FlameModel, scan) -> dict[str, np.ndarray]:
     b = T[:3, 3]
     Q = FLIP_YZ @ R.T
     scale = scan.unit_to_m / s
-    R0 = Rotation.from_rotvec(np.asarray(output.global_orient, dtype=np.float64)).as_matrix()
+    # np.array copies: loaded artifacts are read-only, which scipy's Rotation refuses
+    R0 = Rotation.from_rotvec(np.array(output.global_orient, dtype=np.float64)).as_matrix()
     pose0 = Rotation.from_matrix(Q @ R0).as_rotvec()
-    J0 = _root_joint(flame, output.betas, output.expression)
+    J0 = _root_joint(flame, np.array(output.betas), np.array(output.expression))
     transl = scale * (Q @ J0 - J0 + Q @ (np.asarray(output.transl, dtype=np.float64) - b))
     transl[2] -= ganhead_frame_offset(scan)
     pose = np.concatenate([pose0, output.neck_pose, output.jaw_pose, output.leye_pose, output.reye_pose])
@@ -92,9 +93,17 @@ def ganhead_vertices(d: dict, flame: FlameModel, n_shape: int = 100) -> np.ndarr
     betas = np.asarray(d["betas"], dtype=np.float64).reshape(-1)
     pose = np.asarray(d["pose"], dtype=np.float64).reshape(-1)
     n_expr = len(betas) - n_shape
-    t = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float64))[None]  # noqa: E731
-    params = FlameParams(t(betas[:n_shape]), t(betas[n_shape:]), t(pose[0:3]), t(pose[3:6]), t(pose[6:9]),
-                         t(pose[9:12]), t(pose[12:15]), t(np.zeros(3)))
+    t = lambda a: torch.as_tensor(np.array(a, dtype=np.float64))[None]  # noqa: E731
+    params = FlameParams(
+        t(betas[:n_shape]),
+        t(betas[n_shape:]),
+        t(pose[0:3]),
+        t(pose[3:6]),
+        t(pose[6:9]),
+        t(pose[9:12]),
+        t(pose[12:15]),
+        t(np.zeros(3)),
+    )
     layer = flame.layer(n_shape=n_shape, n_expr=n_expr)
     with torch.no_grad():
         verts = layer(params)["vertices"][0].numpy()
@@ -117,9 +126,14 @@ def save_ganhead_pkl(path: str | Path, d: dict[str, np.ndarray]) -> None:
 class _NumpyOnly(pickle.Unpickler):
     """Resolves only numpy's array reconstruction globals (a pickle can run code)."""
 
-    ALLOWED = {("numpy.core.multiarray", "_reconstruct"), ("numpy._core.multiarray", "_reconstruct"),
-               ("numpy", "ndarray"), ("numpy", "dtype"), ("numpy.core.multiarray", "scalar"),
-               ("numpy._core.multiarray", "scalar")}
+    ALLOWED = {
+        ("numpy.core.multiarray", "_reconstruct"),
+        ("numpy._core.multiarray", "_reconstruct"),
+        ("numpy", "ndarray"),
+        ("numpy", "dtype"),
+        ("numpy.core.multiarray", "scalar"),
+        ("numpy._core.multiarray", "scalar"),
+    }
 
     def find_class(self, module, name):
         if (module, name) in self.ALLOWED:

@@ -47,13 +47,16 @@ class Diverged(RuntimeError):
 
 @dataclass(frozen=True)
 class StagePlan:
-    """One solver stage: which blocks move, the distance gate and the landmark weight."""
+    """One solver pass: which blocks move, the distance gate, the landmark weight, and scales
+    of the dense terms (0: a landmark-only pass, no correspondences) and of the priors."""
 
     name: str
     active: tuple[str, ...]
     iterations: int
     gate: float  # metres
     w_lmk: float
+    data_scale: float = 1.0
+    prior_scale: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -74,6 +77,7 @@ class SolverOptions:
     corr_every: int
     lm_lambda: float
     ftol: float
+    xtol: float  # metres: a step moving no vertex further counts as converged
     max_abs_param: float
     max_normal_deg: float
     lips_normal_deg: float
@@ -105,8 +109,17 @@ def gm_irls(r: np.ndarray, k: float) -> np.ndarray:
 class Problem:
     """Residual bookkeeping for one scan; see the module docstring for the energy."""
 
-    def __init__(self, model: FlameJacobian, regions: FlameRegions, cloud: ScanCloud, lmk_bary_rows,
-                 lmk_target: np.ndarray, lmk_conf: np.ndarray, weights: Weights, opts: SolverOptions):
+    def __init__(
+        self,
+        model: FlameJacobian,
+        regions: FlameRegions,
+        cloud: ScanCloud,
+        lmk_bary_rows,
+        lmk_target: np.ndarray,
+        lmk_conf: np.ndarray,
+        weights: Weights,
+        opts: SolverOptions,
+    ):
         self.model = model
         self.regions = regions
         self.cloud = cloud
@@ -118,26 +131,54 @@ class Problem:
         self.w = weights
         self.opts = opts
         L = model.layout
-        self.prior_w = np.zeros(L.size)
-        for name, wv in (("betas", weights.w_shape), ("expression", weights.w_expr), ("neck_pose", weights.w_neck),
-                         ("jaw_pose", weights.w_jaw), ("leye_pose", weights.w_eyes), ("reye_pose", weights.w_eyes)):
-            self.prior_w[L.slices[name]] = wv
+        self.base_prior = np.zeros(L.size)
+        for name, wv in (
+            ("betas", weights.w_shape),
+            ("expression", weights.w_expr),
+            ("neck_pose", weights.w_neck),
+            ("jaw_pose", weights.w_jaw),
+            ("leye_pose", weights.w_eyes),
+            ("reye_pose", weights.w_eyes),
+        ):
+            self.base_prior[L.slices[name]] = wv
+        self.prior_w = self.base_prior
 
     # -- correspondences -------------------------------------------------------------------
-    def update(self, verts: np.ndarray, gate: float, w_lmk: float) -> None:
+    def update(self, verts: np.ndarray, plan: StagePlan) -> None:
         """Refresh closest points, gates and the sparse residual operator at ``verts``."""
+        self.prior_w = self.base_prior * plan.prior_scale
+        if plan.data_scale > 0:
+            self._update_dense(verts, plan.gate, plan.data_scale)
+        else:
+            self._dense = ([], [], [], [], [], [])
+            self.n_s2m = self.n_m2s = 0
+        self._assemble(plan.w_lmk)
+
+    def _update_dense(self, verts: np.ndarray, gate: float, data_scale: float) -> None:
         F = self.faces
         fn = triangle_normals(verts, F)
         close = closest_on_mesh(self.cloud.points, verts, F)
         plane = neck_plane(verts, self.regions.neck_ring, self.opts.crop_center)
-        g = S2MGate(gate, self.opts.max_normal_deg, self.opts.lips_normal_deg, self.opts.crop_center,
-                    self.opts.crop_radius, self.opts.plane_margin)
+        g = S2MGate(
+            gate,
+            self.opts.max_normal_deg,
+            self.opts.lips_normal_deg,
+            self.opts.crop_center,
+            self.opts.crop_radius,
+            self.opts.plane_margin,
+        )
         keep = gate_s2m(self.cloud, close, fn, self.regions, plane, g)
         idx = np.flatnonzero(keep)
         face, bary, n = close.face[idx], close.bary[idx], fn[close.face[idx]]
         p = self.cloud.points[idx]
-        m = pairs_m2s(self.cloud, verts, vertex_normals(verts, F), self.regions.m2s_vertices, gate,
-                      self.opts.max_normal_deg)
+        m = pairs_m2s(
+            self.cloud,
+            verts,
+            vertex_normals(verts, F),
+            self.regions.m2s_vertices,
+            gate,
+            self.opts.max_normal_deg,
+        )
         rows, cols, vals, b, wts, kind = [], [], [], [], [], []
         # s2m: r = sum_k bary_k n . v[F[face, k]] - n . p
         ns = len(idx)
@@ -148,7 +189,7 @@ class Problem:
         rows.append(r_s), cols.append(c_s), vals.append(v_s)
         b.append(np.einsum("nd,nd->n", n, p))
         omega = np.where(self.regions.face[face], self.w.face_weight, 1.0)
-        wts.append(self.w.w_s2m * omega / max(omega.sum(), 1.0) * ns / max(ns, 1))
+        wts.append(data_scale * self.w.w_s2m * omega / max(omega.sum(), 1.0))
         kind.append(np.zeros(ns, dtype=np.int8))
         # m2s: r = m . v[j] - m . q
         nm = len(m.vertex)
@@ -157,10 +198,15 @@ class Problem:
         cols.append((3 * m.vertex[:, None] + np.arange(3)[None]).reshape(-1))
         vals.append(m.normal.reshape(-1))
         b.append(np.einsum("nd,nd->n", m.normal, m.target))
-        wts.append(np.full(nm, self.w.w_m2s / max(nm, 1)))
+        wts.append(np.full(nm, data_scale * self.w.w_m2s / max(nm, 1)))
         kind.append(np.zeros(nm, dtype=np.int8))
+        self._dense = (rows, cols, vals, b, wts, kind)
+        self.n_s2m, self.n_m2s = ns, nm
+
+    def _assemble(self, w_lmk: float) -> None:
+        rows, cols, vals, b, wts, kind = (list(a) for a in self._dense)
         # landmarks: 3 rows each, r = sum_k b_k v[vid_k] - target
-        off += nm
+        off = self.n_s2m + self.n_m2s
         nl = len(self.lmk_target)
         rl = off + (3 * np.arange(nl)[:, None, None] + np.arange(3)[None, None, :])  # (L, 1, 3)
         rl = np.broadcast_to(rl, (nl, 3, 3)).reshape(-1)
@@ -171,12 +217,12 @@ class Problem:
         wts.append(np.repeat(w_lmk * self.lmk_conf, 3))
         kind.append(np.ones(3 * nl, dtype=np.int8))
         n_rows = off + 3 * nl
-        self.A = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                               shape=(n_rows, 3 * self.V))
+        self.A = sp.csr_matrix(
+            (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n_rows, 3 * self.V)
+        )
         self.b = np.concatenate(b)
         self.row_w = np.concatenate(wts)
         self.robust = np.concatenate(kind) == 0
-        self.n_s2m, self.n_m2s = ns, nm
 
     # -- energy ----------------------------------------------------------------------------
     def residuals(self, verts: np.ndarray) -> np.ndarray:
@@ -210,15 +256,22 @@ def solve(problem: Problem, x0: np.ndarray, plans: list[StagePlan], opts: Solver
     for plan in plans:
         active = model.layout.indices(plan.active)
         lam = opts.lm_lambda
-        small = 0
+        small = stall = 0
+        best = np.inf
         done = 0
         for it in range(plan.iterations):
-            done = it + 1
             verts = model.vertices(x)
             _check(verts, x, opts)
             if it % opts.corr_every == 0:
-                problem.update(verts, plan.gate, plan.w_lmk)
+                problem.update(verts, plan)
             e0 = problem.energy(x, verts)
+            # correspondence updates can end in a small limit cycle: stop when the energy after
+            # the update has not reached a new low for three iterations
+            stall = stall + 1 if e0 > best * (1.0 - opts.ftol) else 0
+            best = min(best, e0)
+            if stall >= 3:
+                break
+            done = it + 1
             _, H, g = problem.normal_equations(x, active)
             if not (np.isfinite(H).all() and np.isfinite(g).all() and np.isfinite(e0)):
                 raise Diverged(f"non-finite energy or gradient in stage {plan.name!r}, iteration {it}")
@@ -236,14 +289,26 @@ def solve(problem: Problem, x0: np.ndarray, plans: list[StagePlan], opts: Solver
                 e1 = problem.energy(xn, vn) if np.isfinite(vn).all() else np.inf
                 if e1 < e0:
                     accepted = True
+                    move = float(np.abs(vn - verts).max())
                     x = xn
                     lam = max(lam / 3.0, 1e-9)
                     break
                 lam *= 4.0
             rel = (e0 - e1) / max(e0, 1e-300) if accepted else 0.0
-            LOG.debug("fit %s it %d E %.4e -> %.4e lam %.1e s2m %d m2s %d", plan.name, it, e0,
-                      e1 if accepted else e0, lam, problem.n_s2m, problem.n_m2s)
-            small = small + 1 if rel < opts.ftol else 0
+            move = move if accepted else 0.0
+            LOG.debug(
+                "fit %s it %d E %.4e -> %.4e lam %.1e move %.2e s2m %d m2s %d",
+                plan.name,
+                it,
+                e0,
+                e1 if accepted else e0,
+                lam,
+                move,
+                problem.n_s2m,
+                problem.n_m2s,
+            )
+            # converged: two steps in a row that barely lower the energy or barely move the mesh
+            small = small + 1 if (rel < opts.ftol or move < opts.xtol) else 0
             if small >= 2:
                 break
         state.iterations.append(done)

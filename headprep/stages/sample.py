@@ -316,7 +316,7 @@ def run(
         joints = flame.layer()(fit.params())["joints"][0].numpy().astype(np.float64)
     J0 = apply(T_f2t, joints[:1])[0]
     yaws = 2.0 * np.pi * np.arange(cfg.n_views) / cfg.n_views
-    R_fit = Rotation.from_rotvec(np.asarray(fit.global_orient, dtype=np.float64).reshape(3)).as_matrix()
+    R_fit = Rotation.from_rotvec(np.array(fit.global_orient, dtype=np.float64).reshape(3)).as_matrix()
     view_go = np.stack([Rotation.from_matrix(yaw_rotation(y) @ R_fit).as_rotvec() for y in yaws])
     views = render_yaw_views(
         V,
