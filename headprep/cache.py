@@ -95,8 +95,9 @@ class Cache:
                 meta = read_json(mp)
             except (OSError, ValueError):
                 continue
-            if meta.get("status") == "ok" and (best is None or meta.get("created", 0) > best[0]):
-                best = (meta.get("created", 0), Entry(stage, scan_id, meta["key"], sub))
+            mtime = mp.stat().st_mtime_ns  # meta.json holds no timestamps (byte-identical artifacts)
+            if meta.get("status") == "ok" and (best is None or mtime > best[0]):
+                best = (mtime, Entry(stage, scan_id, meta["key"], sub))
         return best[1] if best else None
 
     def write(self, stage: str, scan_id: str, key: str, fill: Callable[[Path], None], meta: dict) -> Entry:

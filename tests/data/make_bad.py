@@ -77,7 +77,9 @@ def make_corpus(out: Path, big: bool = False) -> dict:
     big_head = _head_like(3)
     big_head.vertices *= 1e6  # metres written as if they were micrometres: 1e6 too large
     big_head.export(data / "too_large.ply")
-    add("too_large", "too_large.ply", "m", {"stage": "landmarks", "code": "E611"})
+    # Framing covers the top 0.3 m of a head in the stated unit: a head 1e6 too large shows
+    # only its crown cap, and render says so (E611 would follow at landmarks otherwise).
+    add("too_large", "too_large.ply", "m", {"stage": "render", "code": "E614"})
 
     (data / "not_image.png").write_bytes(b"definitely not a PNG")
     _textured_obj(data, "bad_texture", "newmtl skin\nmap_Kd not_image.png\n")
@@ -118,6 +120,10 @@ def _evil_flame(d: Path) -> None:
     payload = {"v_template": np.zeros((10, 3)), "f": _Evil(str(d / "PWNED"))}
     with open(d / "generic_model.pkl", "wb") as fh:
         pickle.dump(payload, fh, protocol=2)
+    # a harmless embedding beside it, so the loader gets as far as the model pickle
+    emb = {"lmk_face_idx": np.zeros(68, dtype=np.uint32), "lmk_b_coords": np.full((68, 3), 1 / 3)}
+    with open(d / "flame_static_embedding_68.pkl", "wb") as fh:
+        pickle.dump(emb, fh, protocol=2)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,1 @@
+"""Inference on a trained model: generate, animate, fit-scan, evaluate (paper Table 2)."""

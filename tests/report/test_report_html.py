@@ -1,0 +1,188 @@
+"""``headprep report`` on a fake run: pictures, failures, flags, curves, evaluation; well-formed HTML."""
+
+import base64
+import io
+import json
+from html.parser import HTMLParser
+
+import numpy as np
+import pytest
+from conftest import N_GT, FakeScan, gt_points, make_fake_cache
+from PIL import Image
+from typer.testing import CliRunner
+
+from headprep.artifacts import save_npz
+from headprep.cli import app
+from headprep.infer.eval_tables import write_tables
+from headprep.infer.evaluate import EvalSettings, evaluate
+from headprep.report import build_report
+from headprep.runner import select_rows
+
+VOID = {"meta", "img", "br", "hr", "input", "link", "source", "col", "area", "base", "wbr"}
+SVG_LEAF = {"polyline", "line", "rect", "circle", "path"}
+
+
+class StrictPage(HTMLParser):
+    """Checks nesting (every non-void tag closed in order) and collects each scan's pictures."""
+
+    def __init__(self) -> None:
+        super().__init__(convert_charrefs=True)
+        self.stack: list[str] = []
+        self.errors: list[str] = []
+        self.scan: str | None = None
+        self.scan_depth = 0
+        self.images: dict[str | None, list[str]] = {}
+        self.svgs = 0
+        self.polylines = 0
+
+    def handle_starttag(self, tag, attrs):
+        a = dict(attrs)
+        if tag == "svg":
+            self.svgs += 1
+        if tag == "polyline":
+            self.polylines += 1
+        if tag == "img":
+            self.images.setdefault(self.scan, []).append(a.get("src", ""))
+        if tag in VOID:
+            return
+        self.stack.append(tag)
+        if tag == "div" and (a.get("id") or "").startswith("scan-"):
+            self.scan, self.scan_depth = a["id"][5:], len(self.stack)
+
+    def handle_startendtag(self, tag, attrs):
+        if tag not in VOID and tag not in SVG_LEAF:
+            self.errors.append(f"self-closed <{tag}/>")
+        if tag == "polyline":
+            self.polylines += 1
+
+    def handle_endtag(self, tag):
+        if tag in VOID:
+            self.errors.append(f"end tag of void <{tag}>")
+            return
+        if not self.stack or self.stack[-1] != tag:
+            self.errors.append(f"</{tag}> closes <{self.stack[-1] if self.stack else None}>")
+            return
+        if tag == "div" and self.scan is not None and len(self.stack) == self.scan_depth:
+            self.scan = None
+        self.stack.pop()
+
+
+@pytest.fixture
+def fake_run(tmp_path, flame):
+    specs = [
+        FakeScan("s0"),
+        FakeScan("s1", fit_rms_mm=12.0, plausible=False, flags=("landmark RMS 12.0 mm > 8.0",)),
+        FakeScan("s2", fail_stage="landmarks", fail_code="E611"),
+    ]
+    cfg, manifest, cache_root = make_fake_cache(tmp_path / "data", flame, specs)
+    recon = tmp_path / "recon" / "s0"  # a fit-scan result for s0: points + its picture
+    recon.mkdir(parents=True)
+    pts, cols = gt_points(flame, specs[0])
+    save_npz(recon / "recon.npz", {"points": pts + 0.01, "colors": cols})
+    Image.fromarray(np.full((16, 32, 3), 90, np.uint8)).save(recon / "posed_front.png")
+    rows = select_rows(manifest)
+    res = evaluate(cfg, manifest, cache_root, rows, EvalSettings(n_points=N_GT), recon.parent, flame)
+    write_tables(res, cache_root / "evaluation")
+    run = tmp_path / "runs" / "20260101-000000"
+    (run / "checkpoints").mkdir(parents=True)
+    (run / "checkpoints" / "last.pt").write_bytes(b"x" * 1000)
+    (run / "config.toml").write_text('name = "tiny"\n')
+    lines = ["step,epoch,loss,occ,iou"] + [
+        f"{s},{s // 10},{1.0 / (s + 1)},{0.5 / (s + 1)},{s / 50}" for s in range(50)
+    ]
+    (run / "metrics.csv").write_text("\n".join(lines) + "\n")
+    (run / "generate").mkdir()
+    Image.fromarray(np.full((20, 30, 3), 200, np.uint8)).save(run / "generate" / "head_000.png")
+    return cfg, manifest, cache_root, tmp_path / "runs"
+
+
+def _parse(path) -> StrictPage:
+    p = StrictPage()
+    p.feed(path.read_text())
+    p.close()
+    assert p.errors == [] and p.stack == []
+    return p
+
+
+def test_report_embeds_pictures_failures_and_flags(fake_run, tmp_path):
+    cfg, manifest, cache_root, runs = fake_run
+    out = tmp_path / "report.html"
+    summary = build_report(cfg, manifest, cache_root, select_rows(manifest), out, runs_dir=runs)
+    page = _parse(out)
+    text = out.read_text()
+    # each complete scan shows its three QA pictures (s0 also its fit-scan picture), decodable
+    for sid, n in (("s0", 4), ("s1", 3)):
+        srcs = page.images[sid]
+        assert len(srcs) == n, sid
+        for src in srcs:
+            assert src.startswith("data:image/jpeg;base64,")
+            with Image.open(io.BytesIO(base64.b64decode(src.split(",", 1)[1]))) as im:
+                assert im.width > 0 and im.height > 0
+    assert "s2" not in page.images  # the failed scan has no pictures ...
+    assert (
+        "E611" in text and "no view has a face" in text and "is the scan a head?" in text
+    )  # ... but its code
+    assert 'class="chip failed"' in text and 'class="chip blocked"' in text
+    assert 'class="scan bad" id="scan-s1"' in text and 'class="scan ok" id="scan-s0"' in text
+    assert '<td class="num bad">12.00</td>' in text  # landmark RMS beyond fit_flame.max_lmk_rms_mm
+    assert "marked implausible" in text
+    # training curves (one SVG per metric) and the run's generated picture
+    assert page.svgs == 3 and page.polylines == 3
+    assert (
+        len(page.images[None]) == 1
+        and "<code>generate/</code>: 1 pictures" in text
+        and "head_000.png" in text
+    )
+    # the evaluation table with its units
+    assert "Full avatar" in text and "8.33 mm" in text
+    assert "fit-scan: model fitted to this scan" in text
+    # per-scan evaluation rows: FLAME for s0 and s1, GANHead for s0, Chamfer in mm
+    ev = json.loads((cache_root / "evaluation" / "evaluation.json").read_text())
+    g = next(r for r in ev["per_scan"] if r["method"] == "GANHead")
+    want = [1000 / 6 * g["full"]["chamfer"], 1000 / 6 * g["face"]["chamfer"], g["full"]["fscore"]]
+    cells = "".join(f'<td class="num">{v:.2f}</td>' for v in want)
+    assert text.count("Chamfer full mm") == 2 and f"<tr><td>GANHead</td>{cells}" in text
+    assert summary == {
+        "scans": 3,
+        "with_problems": 2,
+        "with_warnings": 0,
+        "images": 8,
+        "bytes": len(text.encode()),
+    }
+
+
+def test_report_cli_copy_mode_writes_files(fake_run, tmp_path):
+    cfg, manifest, cache_root, runs = fake_run
+    out = tmp_path / "r" / "run.html"
+    args = ["report", "--manifest", str(manifest.path), "--cache", str(cache_root), "--runs", str(runs)]
+    res = CliRunner().invoke(app, [*args, "--out", str(out), "--images", "copy"])
+    assert res.exit_code == 0, res.output
+    assert "3 scans, 2 with problems" in res.output
+    page = _parse(out)
+    srcs = [s for v in page.images.values() for s in v]
+    assert len(srcs) == 8 and all(s.startswith("run_files/") for s in srcs)
+    for s in srcs:
+        assert (out.parent / s).is_file()
+    res = CliRunner().invoke(app, [*args[:3], "--cache", str(tmp_path / "nope"), "--out", str(out)])
+    assert res.exit_code == 1 and "[E761]" in res.output
+
+
+def test_report_stale_outputs_and_latest_mode(fake_run, tmp_path):
+    """Another fit-flame config: exact keys call the outputs stale (amber); --latest shows them."""
+    from headprep.cache import Cache
+    from headprep.config import load_config
+    from headprep.report import collect_scan
+    from headprep.stages import built_stages
+
+    _, manifest, cache_root, _ = fake_run
+    other = load_config(None, ["fit_flame.n_samples=5000"])
+    row = next(r for r in manifest.rows if r.scan_id == "s0")
+    exact = collect_scan(other, manifest, Cache(cache_root), row, built_stages(), latest=False)
+    assert exact.status["landmarks"] == "ok" and exact.status["fit-flame"] == "stale"
+    assert exact.status["sample"] == "stale" and exact.level == "warn"
+    latest = collect_scan(other, manifest, Cache(cache_root), row, built_stages(), latest=True)
+    assert latest.status["fit-flame"] == latest.status["sample"] == "ok" and latest.level == "ok"
+    out = tmp_path / "stale.html"
+    build_report(other, manifest, cache_root, select_rows(manifest), out)
+    _parse(out)
+    assert 'class="scan warn" id="scan-s0"' in out.read_text()
