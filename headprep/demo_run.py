@@ -71,8 +71,10 @@ def measure(cfg, manifest, cache_root: Path, rows, truth_dir: Path, stages: list
 def landmark_errors(pred: np.ndarray, true: np.ndarray) -> dict:
     iod = float(np.linalg.norm(true[36] - true[45]))
     err = np.linalg.norm(pred - true, axis=1) / iod * 100
-    return {"lmk_inner51_median_pct_iod": float(np.nanmedian(err[17:])),
-            "lmk_jaw_median_pct_iod": float(np.nanmedian(err[:17]))}
+    return {
+        "lmk_inner51_median_pct_iod": float(np.nanmedian(err[17:])),
+        "lmk_jaw_median_pct_iod": float(np.nanmedian(err[:17])),
+    }
 
 
 def fit_errors(fit, gt: dict, cfg) -> dict:
@@ -85,8 +87,12 @@ def fit_errors(fit, gt: dict, cfg) -> dict:
     face = face if len(face) else np.arange(len(pred))
     unit_mm = 1000.0 * float(np.linalg.norm(gt["T_flame_to_scan"][:3, 0])) ** -1  # scan units -> mm
     err = np.linalg.norm(pred[face] - gt["flame_vertices"][face], axis=1) * unit_mm
-    return {"fit_face_median_mm": float(np.median(err)), "fit_face_p95_mm": float(np.percentile(err, 95)),
-            "fit_lmk_rms_mm": float(fit.lmk_rms_mm), "fit_s2m_median_mm": float(fit.s2m_median_mm)}
+    return {
+        "fit_face_median_mm": float(np.median(err)),
+        "fit_face_p95_mm": float(np.percentile(err, 95)),
+        "fit_lmk_rms_mm": float(fit.lmk_rms_mm),
+        "fit_s2m_median_mm": float(fit.s2m_median_mm),
+    }
 
 
 def print_errors(console: Console, errors: dict[str, dict]) -> None:
