@@ -202,7 +202,7 @@ def train_cli(config: ConfigOpt = None,
 
     Config: pipelines/train_tiny.toml (CPU, minutes) or pipelines/train_reference.toml (GPUs).
     Multi-GPU: torchrun --nproc_per_node=N -m headprep.train --config ... (same code path).
-    Precompute and stage 2 (normal + texture) are not built yet.
+    Stage 2 (precompute + normal / texture nets): --set train.stage=2 --resume <stage-1 checkpoint>.
     """
     from headprep.console import CONSOLE
     from headprep.train.data_sources import run_from_config
@@ -217,18 +217,163 @@ def train_cli(config: ConfigOpt = None,
         res = run_from_config(load_train_config(config, overrides), resume=resume)
     except HeadprepError as exc:
         _fail(exc)
-    CONSOLE.print(f"stage 1 done: {res.step} steps, run folder {res.run_dir}")
+    CONSOLE.print(f"stage {res.stage} done: {res.step} steps, run folder {res.run_dir}")
 # fmt: on
 
 
-for _name, _doc in [
-    ("generate", "Sample new heads from a trained model (mesh + turntable)."),
-    ("animate", "Deform a generated or fitted avatar with FLAME pose / expression."),
-    ("fit-scan", "Fit the model's codes to an unseen raw scan."),
-    ("evaluate", "Chamfer, F-score and colour distance (paper Table 2)."),
-    ("report", "One HTML page for a run."),
-]:
-    app.command(_name)(_not_built(_name, _doc))
+# fmt: off
+CkptOpt = Annotated[Path, typer.Option("--checkpoint", "-k", help="trained checkpoint, e.g. runs/<run>/checkpoints/last.pt")]
+DeviceOpt = Annotated[str, typer.Option("--device", help="auto, cpu or cuda")]
+ResOpt = Annotated[int, typer.Option("--resolution", help="marching-cubes cells per axis (multi-resolution search)")]
+SizeOpt = Annotated[int, typer.Option("--size", help="image height in pixels")]
+
+
+@app.command("generate")
+def generate_cli(checkpoint: CkptOpt, out: Annotated[Path, typer.Option("--out", "-o", help="output folder")] = Path("generated"),
+                 n: Annotated[int, typer.Option("--n", help="avatars to sample")] = 4,
+                 seed: Annotated[int, typer.Option("--seed", help="sampling seed")] = 0,
+                 scale: Annotated[float, typer.Option("--scale", help="spread of the codes around their mean")] = 1.0,
+                 sigma: Annotated[float, typer.Option("--sigma", help="std of N(0, sigma) codes if too few training scans")] = 0.5,
+                 interpolate: Annotated[tuple[str, str] | None, typer.Option("--interpolate", help="two training scan ids: interpolate their codes")] = None,
+                 steps: Annotated[int, typer.Option("--steps", help="interpolation steps, endpoints included")] = 5,
+                 resolution: ResOpt = 256, views: Annotated[int, typer.Option("--views", help="turntable images per avatar")] = 8,
+                 size: SizeOpt = 256, device: DeviceOpt = "auto", verbose: VerboseOpt = False) -> None:
+    """Sample new heads (or interpolate two training scans): canonical mesh PLY (colours, normals) + turntable PNGs."""
+    from headprep.console import CONSOLE
+    from headprep.infer.avatars import load_model
+    from headprep.infer.generate import GenerateSettings, generate
+    from headprep.train.stage2_config import MeshConfig
+    _setup_logging(verbose)
+    try:
+        lm = load_model(checkpoint, device=device)
+        s = GenerateSettings(n=n, seed=seed, scale=scale, sigma=sigma, interpolate=interpolate, steps=steps,
+                             mesh=MeshConfig(resolution=resolution), views=views, size=size)
+        res = generate(lm, s, out)
+    except HeadprepError as exc:
+        _fail(exc)
+    CONSOLE.print(f"wrote {len(res['avatars'])} avatars to {out}")
+
+
+@app.command("animate")
+def animate_cli(checkpoint: CkptOpt, out: Annotated[Path, typer.Option("--out", "-o", help="output folder")] = Path("animated"),
+                avatar: Annotated[Path | None, typer.Option("--avatar", help="avatar.npz from generate / fit-scan")] = None,
+                scan: Annotated[str | None, typer.Option("--scan", help="a training scan's codes instead")] = None,
+                jaw: Annotated[str | None, typer.Option("--jaw", help="jaw rad about x, or a,b,c axis-angle")] = None,
+                neck: Annotated[str | None, typer.Option("--neck", help="a,b,c axis-angle")] = None,
+                global_orient: Annotated[str | None, typer.Option("--global-orient", help="a,b,c axis-angle")] = None,
+                leye: Annotated[str | None, typer.Option("--leye", help="a,b,c axis-angle")] = None,
+                reye: Annotated[str | None, typer.Option("--reye", help="a,b,c axis-angle")] = None,
+                expression: Annotated[str | None, typer.Option("--expression", help="index:value,... e.g. 0:1.5,3:-1")] = None,
+                sequence: Annotated[list[Path] | None, typer.Option("--sequence", help="npz / json / fit-flame cache folder (repeatable)")] = None,
+                resolution: ResOpt = 256, size: SizeOpt = 256, device: DeviceOpt = "auto", verbose: VerboseOpt = False) -> None:
+    """Deform an avatar to FLAME pose / expression parameters: one PLY + PNG per frame."""
+    from headprep.console import CONSOLE
+    from headprep.infer.animate import animate, cli_frame, load_sequence
+    from headprep.infer.avatars import Avatar, load_model, training_avatar
+    from headprep.train.stage2_config import MeshConfig
+    _setup_logging(verbose)
+    if (avatar is None) == (scan is None):
+        _fail(HeadprepError("E902", "give exactly one of --avatar FILE and --scan ID", "e.g. --avatar generated/sample_000/avatar.npz"), 2)
+    try:
+        lm = load_model(checkpoint, device=device)
+        av = Avatar.load(avatar, lm) if avatar is not None else training_avatar(lm, scan)
+        over = cli_frame(jaw, neck, global_orient, leye, reye, expression)
+        frames = [f for p in (sequence or []) for f in load_sequence(p)] or [{}]
+        res = animate(lm, av, [f | over for f in frames], out, MeshConfig(resolution=resolution), size)
+    except HeadprepError as exc:
+        _fail(exc)
+    CONSOLE.print(f"wrote {len(res['frames'])} frames to {out}")
+
+
+@app.command("fit-scan")
+def fit_scan_cli(checkpoint: CkptOpt, scan: Annotated[list[str] | None, typer.Option("--scan", help="scan id (repeatable)")] = None,
+                 cache: CacheOpt = DEFAULT_CACHE,
+                 manifest: Annotated[Path | None, typer.Option("--manifest", "-m", help="manifest (with --config: exact cache keys; with --split: its scans)")] = None,
+                 config: ConfigOpt = None,
+                 split: Annotated[str | None, typer.Option("--split", help="fit every scan of this manifest split")] = None,
+                 out: Annotated[Path, typer.Option("--out", "-o", help="results: OUT/<scan_id>/")] = Path("fitted"),
+                 steps: Annotated[int, typer.Option("--steps", help="Adam steps")] = 300,
+                 lr: Annotated[float, typer.Option("--lr", help="Adam learning rate")] = 0.02,
+                 seed: Annotated[int, typer.Option("--seed", help="seed of the fit's point subsets")] = 0,
+                 resolution: ResOpt = 256, device: DeviceOpt = "auto", verbose: VerboseOpt = False) -> None:
+    """Fit the model's shape / detail / colour codes to unseen scans (their cached sample + fit-flame outputs)."""
+    from headprep.console import CONSOLE
+    from headprep.infer.avatars import load_model
+    from headprep.infer.fit_scan import FitSettings, fit_scan, load_scan, scan_ids_of
+    from headprep.train.stage2_config import MeshConfig
+    _setup_logging(verbose)
+    try:
+        ids = scan_ids_of(scan or [], manifest, split)
+        lm = load_model(checkpoint, device=device)
+        s = FitSettings(steps=steps, lr=lr, seed=seed, mesh=MeshConfig(resolution=resolution))
+        for sid in ids:
+            rec = fit_scan(lm, load_scan(cache, sid, lm.flame, config, manifest), s, out / sid)
+            CONSOLE.print(f"{sid}: occupancy IoU {rec['iou_start']:.3f} -> {rec['iou_end']:.3f}, wrote {out / sid}")
+    except HeadprepError as exc:
+        _fail(exc, 2 if exc.code == "E902" else 1)
+# fmt: on
+
+
+# fmt: off
+@app.command("evaluate")
+def evaluate_cli(config: ConfigOpt = None, manifest: ManifestOpt = Path("manifest.csv"),
+                 cache: CacheOpt = DEFAULT_CACHE, set_: SetOpt = None, root: RootOpt = None,
+                 split: Annotated[list[str] | None, typer.Option("--split", help="manifest splits (default: all)")] = None,
+                 recon: Annotated[Path | None, typer.Option("--recon", help="fit-scan --out folder: <DIR>/<scan_id>/posed.ply (or recon.npz)")] = None,
+                 out: Annotated[Path | None, typer.Option("--out", "-o", help="output folder (default <cache>/evaluation)")] = None,
+                 n_points: Annotated[int, typer.Option("--points", help="points per set and scan")] = 100_000,
+                 threshold: Annotated[float, typer.Option("--threshold", help="F-score threshold, training units (0.05 = 8.33 mm)")] = 0.05,
+                 face_rule: Annotated[str, typer.Option("--face-rule", help="flame_face or z_half")] = "flame_face",
+                 latest: Annotated[bool, typer.Option("--latest", help="newest cached outputs of any key")] = False) -> None:
+    """Chamfer, F-score and colour distance (paper Table 2) of the FLAME fits (and fit-scan results)."""
+    from headprep.config import load_config
+    from headprep.console import CONSOLE
+    from headprep.infer.eval_tables import print_table, write_tables
+    from headprep.infer.evaluate import EvalSettings, evaluate
+    from headprep.manifest import read_manifest
+    from headprep.runner import select_rows
+    try:
+        if face_rule not in ("flame_face", "z_half"):
+            raise HeadprepError("E902", f"--face-rule {face_rule!r}", "flame_face or z_half")
+        cfg = load_config(config, set_ or [])
+        m = read_manifest(manifest, root)
+        rows = select_rows(m, splits=tuple(split) if split else ("train", "val", "test"))
+        settings = EvalSettings(n_points=n_points, threshold=threshold, face_rule=face_rule, latest=latest, seed=cfg.run.seed)
+        result = evaluate(cfg, m, cache, rows, settings, recon_dir=recon)
+        paths = write_tables(result, out or cache / "evaluation")
+    except HeadprepError as exc:
+        _fail(exc, 2 if exc.code == "E902" else 1)
+    print_table(CONSOLE, result)
+    CONSOLE.print(f"wrote {paths['json']}, {paths['csv']}")
+
+
+@app.command("report")
+def report_cli(config: ConfigOpt = None, manifest: ManifestOpt = Path("manifest.csv"),
+               cache: CacheOpt = DEFAULT_CACHE, set_: SetOpt = None, root: RootOpt = None,
+               runs: Annotated[Path | None, typer.Option("--runs", help="training runs folder (or one run folder)")] = None,
+               eval_json: Annotated[Path | None, typer.Option("--eval", help="evaluation.json (default <cache>/evaluation/)")] = None,
+               out: Annotated[Path, typer.Option("--out", "-o", help="HTML file")] = Path("report.html"),
+               images: Annotated[str, typer.Option("--images", help="embed (base64) or copy (<out>_files/)")] = "embed",
+               max_scans: Annotated[int, typer.Option("--max-scans", help="scan sections at most (problems first)")] = 200,
+               latest: Annotated[bool, typer.Option("--latest", help="newest cached outputs of any key")] = False) -> None:
+    """One HTML page for a run: failures, stage status, QA pictures, fit errors, training, evaluation."""
+    from headprep.config import load_config
+    from headprep.console import CONSOLE
+    from headprep.manifest import read_manifest
+    from headprep.report import build_report
+    from headprep.runner import select_rows
+    try:
+        if images not in ("embed", "copy"):
+            raise HeadprepError("E902", f"--images {images!r}", "embed or copy")
+        cfg = load_config(config, set_ or [])
+        m = read_manifest(manifest, root)
+        rows = select_rows(m)
+        res = build_report(cfg, m, cache, rows, out, runs_dir=runs, eval_json=eval_json, images=images,
+                           latest=latest, max_scans=max_scans)
+    except HeadprepError as exc:
+        _fail(exc, 2 if exc.code == "E902" else 1)
+    CONSOLE.print(f"wrote {out}: {res['scans']} scans, {res['with_problems']} with problems, {res['images']} pictures")
+# fmt: on
 
 
 # fmt: off

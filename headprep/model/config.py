@@ -85,10 +85,43 @@ class DeformerConfig(StageConfig):
     canonical_jaw: float = Field(0.2, description="canonical jaw opening (rad about x)")
 
 
+class NormalConfig(StageConfig):
+    """Normal MLP N (shape-neutral point + [z_detail, shape feature f_s] -> normal, feature f_n)."""
+
+    width: int = Field(256, description="hidden width")
+    depth: int = Field(8, description="hidden layers")
+    skip_in: tuple[int, ...] = Field((4,), description="linear layers that get the embedded input again")
+    multires: int = Field(6, description="positional-encoding frequencies (39-d input at 6)")
+    weight_norm: bool = Field(True, description="weight-normalised linear layers")
+    softplus_beta: float = Field(100.0, description="Softplus beta of the hidden activations")
+
+
+class TextureConfig(StageConfig):
+    """Texture MLP T (shape-neutral point + [z_color, pose 15, expression 50, f_s, f_n] -> colour)."""
+
+    width: int = Field(256, description="hidden width")
+    depth: int = Field(8, description="hidden layers")
+    skip_in: tuple[int, ...] = Field((4,), description="linear layers that get the embedded input again")
+    multires: int = Field(6, description="positional-encoding frequencies")
+    weight_norm: bool = Field(True, description="weight-normalised linear layers")
+    softplus_beta: float = Field(100.0, description="Softplus beta of the hidden activations")
+    global_orient: bool = Field(
+        False,
+        description="feed the global head rotation to T (the reference does; off: its 3 pose "
+        "inputs are zero, so colours do not depend on where the head faces)",
+    )
+
+
 class ModelConfig(StageConfig):
-    """GANHead stage-1 networks."""
+    """GANHead networks (stage 1: codes z_shape, G, C, D; stage 2: z_detail, z_color, N, T)."""
 
     dim_shape: int = Field(256, description="shape code size n_s")
+    dim_detail: int = Field(128, description="detail code size n_d (stage 2)")
+    dim_color: int = Field(
+        64, description="colour code size n_c (stage 2; 64 as the released texture net implies)"
+    )
+    normal: NormalConfig = NormalConfig()
+    texture: TextureConfig = TextureConfig()
     generator: GeneratorConfig = GeneratorConfig()
     geometry: GeometryConfig = GeometryConfig()
     skinning: SkinningConfig = SkinningConfig()
@@ -110,12 +143,21 @@ class ModelConfig(StageConfig):
             skinning=SkinningConfig(width=32, depth=3, blend_head_layer=2),
             shape_removal=ShapeRemovalConfig(width=32, depth=3),
             deformer=DeformerConfig(max_steps=12),
+            dim_detail=8,
+            dim_color=8,
+            normal=NormalConfig(width=32, depth=3, skip_in=(2,), multires=4),
+            texture=TextureConfig(width=32, depth=3, skip_in=(2,), multires=4),
         )
 
 
 class TrainConfig(StageConfig):
     """Stage-1 optimisation (reference/ganhead.md §2.5, §2.8, §2.11)."""
 
+    stage: Literal[1, 2] = Field(
+        1,
+        description="1: geometry + deformer; 2: precompute, then normal + texture "
+        "(needs --resume with a stage-1 or stage-2 checkpoint; settings in [stage2])",
+    )
     seed: int = Field(42, description="seed of the initialisation, the batch order and the point draws")
     lr: float = Field(1e-3, description="Adam learning rate")
     adam_betas: tuple[float, float] = Field((0.9, 0.999), description="Adam betas")

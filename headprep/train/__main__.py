@@ -11,7 +11,7 @@ from headprep.errors import HeadprepError
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m headprep.train", description="GANHead stage-1 training")
+    ap = argparse.ArgumentParser(prog="python -m headprep.train", description="GANHead training")
     ap.add_argument("--config", default=None, help="training TOML (pipelines/train_*.toml)")
     ap.add_argument(
         "--set", dest="overrides", action="append", default=[], help="override, e.g. train.lr=5e-4"
@@ -27,7 +27,7 @@ def main(argv: list[str] | None = None) -> int:
         sys.stderr.write(f"{exc}\n")
         return 1
     if res.run_dir is not None:
-        sys.stdout.write(f"stage 1 done: {res.step} steps, run folder {res.run_dir}\n")
+        sys.stdout.write(f"stage {res.stage} done: {res.step} steps, run folder {res.run_dir}\n")
     return 0
 
 

@@ -38,9 +38,12 @@ def _fit_params(fit) -> dict[str, np.ndarray]:
 
 
 def scan_from_outputs(
-    scan_id: str, sample, fit, skin, flame: FlameModel, source_key: str = ""
+    scan_id: str, sample, fit, skin, flame: FlameModel, source_key: str = "", with_views: bool = False
 ) -> ScanTrainData:
-    """One :class:`ScanTrainData` from loaded sample / fit-flame / skin-targets Outputs (skin may be None)."""
+    """One :class:`ScanTrainData` from loaded sample / fit-flame / skin-targets Outputs (skin may be None).
+
+    ``with_views`` also keeps the sample stage's training views (stage 2).
+    """
     if not np.allclose(sample.T_flame_to_train, flame_to_train(flame.v_template), rtol=0, atol=FRAME_ATOL):
         raise ContractError(
             f"scan {scan_id!r}: the sample stage's training frame is not FLAME model {flame.name!r}'s",
@@ -72,10 +75,23 @@ def scan_from_outputs(
         flame=_fit_params(fit),
         source_key=source_key,
         **nn,
+        **(_views(sample) if with_views else {}),
     )
 
 
-def _load_scan(scan_id: str, dirs: dict[str, Path], flame: FlameModel, source_key: str) -> ScanTrainData:
+def _views(sample) -> dict:
+    return {
+        "view_rgb": np.asarray(sample.view_rgb, np.uint8),
+        "view_normal": np.asarray(sample.view_normal, np.uint8),
+        "view_mask": np.asarray(sample.view_mask, bool),
+        "view_global_orient": np.asarray(sample.view_global_orient, np.float64),
+        "view_extent": float(sample.view_extent),
+    }
+
+
+def _load_scan(
+    scan_id: str, dirs: dict[str, Path], flame: FlameModel, source_key: str, with_views: bool = False
+) -> ScanTrainData:
     from headprep.stages import fit_flame, sample, skin_targets
 
     skin = skin_targets.Output.load(dirs["skin-targets"]) if "skin-targets" in dirs else None
@@ -86,10 +102,13 @@ def _load_scan(scan_id: str, dirs: dict[str, Path], flame: FlameModel, source_ke
         skin,
         flame,
         source_key,
+        with_views,
     )
 
 
-def cache_dataset(cfg: Stage1RunConfig, flame: FlameModel, with_nn: bool) -> Stage1Dataset:
+def cache_dataset(
+    cfg: Stage1RunConfig, flame: FlameModel, with_nn: bool, with_views: bool = False
+) -> Stage1Dataset:
     """A lazy :class:`Stage1Dataset` over the cached stage outputs of the manifest's scans."""
     from headprep.cache import Cache
     from headprep.config import load_config
@@ -107,7 +126,9 @@ def cache_dataset(cfg: Stage1RunConfig, flame: FlameModel, with_nn: bool) -> Sta
     sources, ids, keys = [], [], []
     for row in rows:
         if pipeline is not None:
-            want = stage_keys(stages[-1], row, pipeline, manifest.root)
+            want = {}
+            for s in stages:  # "sample" is not upstream of "fit-flame": ask for each
+                want.update(stage_keys(s, row, pipeline, manifest.root))
             entries = {s: cache.require(s, row.scan_id, want[s]) for s in stages}
         else:
             entries = {s: cache.latest(s, row.scan_id) for s in stages}
@@ -119,7 +140,8 @@ def cache_dataset(cfg: Stage1RunConfig, flame: FlameModel, with_nn: bool) -> Sta
                     f"run 'headprep run --until {stages[-1]}'",
                 )
         key = ";".join(f"{s}:{e.key}" for s, e in entries.items())
-        sources.append(partial(_load_scan, row.scan_id, {s: e.path for s, e in entries.items()}, flame, key))
+        dirs = {s: e.path for s, e in entries.items()}
+        sources.append(partial(_load_scan, row.scan_id, dirs, flame, key, with_views))
         ids.append(row.scan_id)
         keys.append(key)
     tc = cfg.train
@@ -135,8 +157,10 @@ def cache_dataset(cfg: Stage1RunConfig, flame: FlameModel, with_nn: bool) -> Sta
 
 
 def build_dataset(cfg: Stage1RunConfig, flame: FlameModel) -> Stage1Dataset:
-    """The dataset a run config asks for (precomputed FLAME targets only when the run uses them)."""
-    with_nn = cfg.train.flame_targets != "live"
+    """The dataset a run config asks for (precomputed FLAME targets only when the run uses them;
+    training views for stage 2)."""
+    stage2 = cfg.train.stage == 2
+    with_nn = cfg.train.flame_targets != "live" and not stage2
     if cfg.data.source == "synthetic":
         from headprep.train.synthetic import synthetic_scans
 
@@ -150,15 +174,27 @@ def build_dataset(cfg: Stage1RunConfig, flame: FlameModel) -> Stage1Dataset:
             hair=d.hair,
             pose_scale=d.pose_scale,
             with_nn=with_nn,
+            n_surface=d.n_surface,
+            n_views=d.n_views if stage2 else 0,
+            view_size=d.view_size,
         )
         return Stage1Dataset.from_scans(scans, cfg.train.points_near, cfg.train.points_uniform, with_nn)
-    return cache_dataset(cfg, flame, with_nn)
+    return cache_dataset(cfg, flame, with_nn, with_views=stage2)
 
 
 def run_from_config(cfg: Stage1RunConfig, resume: str | Path | None = None):
-    """Resolve the FLAME model and the data of ``cfg`` and train (what ``headprep train`` calls)."""
+    """Resolve the FLAME model and the data of ``cfg`` and train (what ``headprep train`` calls).
+
+    ``train.stage = 2`` runs :func:`headprep.train.stage2.train_stage2` with ``resume`` as
+    the stage-1 checkpoint to start from (or a stage-2 checkpoint to resume).
+    """
     from headprep.flame.source import get_flame
-    from headprep.train.stage1 import train_stage1
 
     flame = get_flame(cfg.flame)
+    if cfg.train.stage == 2:
+        from headprep.train.stage2 import train_stage2
+
+        return train_stage2(cfg, build_dataset(cfg, flame), flame, checkpoint=resume)
+    from headprep.train.stage1 import train_stage1
+
     return train_stage1(cfg, build_dataset(cfg, flame), flame, resume=resume)

@@ -55,6 +55,13 @@ class ScanTrainData:
         nn_dist: (N,) float32 distance to it (training-frame units), or None.
         source_key: identity of the data (upstream cache keys or generator settings);
             part of the run's dataset key.
+        view_rgb: (K, S, S, 3) uint8 training views (stage 2), unlit colour, white
+            background, or None. View k shows the scan turned by its yaw about the fitted
+            root joint: the scan posed with global orientation ``view_global_orient[k]``.
+        view_normal: (K, S, S, 3) uint8 normal maps ``0.5 n + 0.5`` (frame of the turned scan), or None.
+        view_mask: (K, S, S) bool pixels that see the scan, or None.
+        view_global_orient: (K, 3) float64 axis-angle global orientation of each view, or None.
+        view_extent: half-width of the orthographic view window (training-frame units).
     """
 
     scan_id: str
@@ -69,6 +76,11 @@ class ScanTrainData:
     nn_bary: np.ndarray | None = None
     nn_dist: np.ndarray | None = None
     source_key: str = field(default="")
+    view_rgb: np.ndarray | None = None
+    view_normal: np.ndarray | None = None
+    view_mask: np.ndarray | None = None
+    view_global_orient: np.ndarray | None = None
+    view_extent: float = 1.0
 
     def __post_init__(self) -> None:
         N = self.occ_points.shape[0]
@@ -100,6 +112,19 @@ class ScanTrainData:
                         "nn targets per occupancy point",
                     )
                 )
+        views = (self.view_rgb, self.view_normal, self.view_mask, self.view_global_orient)
+        if any(a is not None for a in views):
+            checks.append((all(a is not None for a in views), "all four view arrays together"))
+            if all(a is not None for a in views):
+                K = len(self.view_global_orient)
+                S = self.view_rgb.shape[1] if self.view_rgb.ndim == 4 else -1
+                rgb, nrm, msk = self.view_rgb, self.view_normal, self.view_mask
+                checks += [
+                    (rgb.shape == (K, S, S, 3) and rgb.dtype == np.uint8, "view_rgb (K, S, S, 3) uint8"),
+                    (nrm.shape == (K, S, S, 3) and nrm.dtype == np.uint8, "view_normal (K, S, S, 3) uint8"),
+                    (msk.shape == (K, S, S) and msk.dtype == bool, "view_mask (K, S, S) bool"),
+                    (self.view_global_orient.shape == (K, 3), "view_global_orient (K, 3)"),
+                ]
         for ok, what in checks:
             if not ok:
                 raise ContractError(
@@ -111,6 +136,10 @@ class ScanTrainData:
     @property
     def has_nn_targets(self) -> bool:
         return self.nn_face is not None
+
+    @property
+    def has_views(self) -> bool:
+        return self.view_rgb is not None
 
 
 ScanSource = ScanTrainData | Callable[[], ScanTrainData]

@@ -1,4 +1,4 @@
-"""The training-run file: ``[model]``, ``[train]``, ``[data]`` and ``[flame]`` TOML sections.
+"""The training-run file: ``[model]``, ``[train]``, ``[data]``, ``[flame]`` and ``[stage2]`` TOML sections.
 
 Presets live in ``pipelines/train_tiny.toml`` and ``pipelines/train_reference.toml``; any
 key can be overridden with ``--set train.lr=5e-4`` style strings (JSON values with a
@@ -17,6 +17,7 @@ from headprep.config import FlameConfig, parse_override
 from headprep.errors import ConfigError
 from headprep.model.config import ModelConfig, TrainConfig
 from headprep.stages.base import StageConfig
+from headprep.train.stage2_config import Stage2Config
 
 
 class DataConfig(StageConfig):
@@ -46,6 +47,9 @@ class DataConfig(StageConfig):
     n_uniform: int = Field(20000, description="uniform occupancy points per synthetic scan")
     hair: float = Field(0.006, description="hair-cap thickness of synthetic scans (metres)")
     pose_scale: float = Field(1.0, description="scale of the synthetic scans' random poses")
+    n_surface: int = Field(2000, description="surface samples (colour, normal) per synthetic scan")
+    n_views: int = Field(9, description="training views per synthetic scan (stage 2; yaw 2 pi k / n)")
+    view_size: int = Field(256, description="training view size in pixels (synthetic, stage 2)")
 
 
 class Stage1RunConfig(StageConfig):
@@ -61,6 +65,7 @@ class Stage1RunConfig(StageConfig):
     train: TrainConfig = TrainConfig()
     data: DataConfig = DataConfig()
     flame: FlameConfig = FlameConfig()
+    stage2: Stage2Config = Stage2Config()
 
     @classmethod
     def tiny(cls) -> "Stage1RunConfig":
@@ -69,7 +74,10 @@ class Stage1RunConfig(StageConfig):
             name="tiny",
             model=ModelConfig.tiny(),
             train=TrainConfig.tiny(),
-            data=DataConfig(source="synthetic", n_scans=2, n_near=4000, n_uniform=4000),
+            data=DataConfig(
+                source="synthetic", n_scans=2, n_near=4000, n_uniform=4000, n_views=3, view_size=64
+            ),
+            stage2=Stage2Config.tiny(),
         )
 
 

@@ -45,6 +45,7 @@ class TrainResult:
         run_dir: the run folder (None on ranks > 0 or when writing is off).
         metrics: the last logged metrics (averaged over ranks).
         last_checkpoint: path of the final checkpoint (rank 0), or None.
+        stage: 1, or 2 for :func:`headprep.train.stage2.train_stage2` (model: GANHeadFull).
     """
 
     model: GANHead
@@ -52,6 +53,7 @@ class TrainResult:
     run_dir: Path | None
     metrics: dict[str, float] = field(default_factory=dict)
     last_checkpoint: Path | None = None
+    stage: int = 1
 
 
 def total_steps(cfg: Stage1RunConfig, n_scans: int, world_size: int) -> int:

@@ -159,6 +159,9 @@ def synthetic_scans(
     hair: float = 0.006,
     pose_scale: float = 1.0,
     with_nn: bool = True,
+    n_views: int = 0,
+    view_size: int = 256,
+    view_extent: float = 1.0,
 ) -> list[ScanTrainData]:
     """Posed synthetic scans of ``model`` with stage-1 samples in the training frame.
 
@@ -174,11 +177,18 @@ def synthetic_scans(
         pose_scale: multiplies the random pose.
         with_nn: compute nearest-surface FLAME targets (face id + barycentrics) for every
             occupancy point against the posed FLAME mesh (no hair).
+        n_views: stage-2 training views per scan (0: none), rendered like the sample stage's
+            (:func:`headprep.geometry.ortho_render.render_yaw_views`: yaw ``2 pi k / n_views``
+            about the posed root joint, orthographic, the colour of :func:`synthetic_color`).
+        view_size: view size in pixels.
+        view_extent: half-width of the orthographic window (training units).
     """
     T = flame_to_train(model.v_template)
     key = hashlib.sha256(
         f"{model.content_hash()}:{seed}:{n_near}:{n_uniform}:{sigma}:{hair}:{pose_scale}".encode()
     ).hexdigest()
+    if n_views > 0:  # views are extra data: stage-1 keys stay what they were
+        key = hashlib.sha256(f"{key}:views:{n_views}:{view_size}:{view_extent}".encode()).hexdigest()
     scans = []
     for i in range(n_scans):
         rng = np.random.default_rng([seed, i])
@@ -191,7 +201,7 @@ def synthetic_scans(
         pts = np.concatenate([near, uni])
         labels = (igl.fast_winding_number(verts, model.faces, pts) > 0.5).astype(np.float32)
         surf, fid = trimesh.sample.sample_surface(mesh, n_surface, seed=int(rng.integers(2**31)))
-        colors = 0.5 + 0.5 * np.sin(3.0 * surf + np.array([0.0, 1.0, 2.0]))
+        colors = synthetic_color(surf)
         nn = {}
         if with_nn:
             fit = apply(T, posed_mesh(model, params, 0.0))
@@ -215,6 +225,50 @@ def synthetic_scans(
                 flame={k: np.asarray(params[k], np.float64) for k in FLAME_SIZES},
                 source_key=f"{key}:{i}",
                 **nn,
+                **(_views(model, params, verts, n_views, view_size, view_extent) if n_views else {}),
             )
         )
     return scans
+
+
+def synthetic_color(points: np.ndarray) -> np.ndarray:
+    """The synthetic scans' colour field: ``0.5 + 0.5 sin(3 p + (0, 1, 2))`` in [0, 1] (posed points)."""
+    return 0.5 + 0.5 * np.sin(3.0 * np.asarray(points) + np.array([0.0, 1.0, 2.0]))
+
+
+def _views(
+    model: FlameModel, params: dict, verts: np.ndarray, n_views: int, size: int, extent: float
+) -> dict:
+    """Training views of one synthetic scan (mesh ``verts``, training frame): ScanTrainData's view fields."""
+    import torch
+    from scipy.spatial.transform import Rotation
+
+    from headprep.geometry.mesh_sampling import bary_points, vertex_normals
+    from headprep.geometry.ortho_render import render_yaw_views, yaw_rotation
+
+    T = flame_to_train(model.v_template)
+    p = FlameParams.from_numpy({k: np.asarray(v)[None] for k, v in params.items()})
+    with torch.no_grad():
+        joints = model.layer()(p)["joints"][0].numpy()
+    J0 = apply(T, joints[:1])[0]
+    yaws = 2.0 * np.pi * np.arange(n_views) / n_views
+    R_fit = Rotation.from_rotvec(np.asarray(params["global_orient"], np.float64)).as_matrix()
+    orient = np.stack([Rotation.from_matrix(yaw_rotation(y) @ R_fit).as_rotvec() for y in yaws])
+    F = np.asarray(model.faces, np.int64)
+    views = render_yaw_views(
+        verts,
+        F,
+        lambda fid, bary: synthetic_color(bary_points(verts, F, fid, bary)),
+        yaws,
+        J0,
+        size=size,
+        extent=extent,
+        normals=vertex_normals(verts, F),
+    )
+    return {
+        "view_rgb": views.rgb,
+        "view_normal": views.normal,
+        "view_mask": views.mask,
+        "view_global_orient": orient,
+        "view_extent": float(extent),
+    }

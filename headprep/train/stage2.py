@@ -1,0 +1,256 @@
+"""The stage-2 training loop (normal + texture networks; the stage-1 parts frozen).
+
+Start: ``headprep train --config ... --set train.stage=2 --resume CKPT``. With a **stage-1**
+checkpoint, stage 2 starts at step 0 in a new run folder: the stage-1 weights are loaded
+into :attr:`GANHeadFull.coarse` and frozen, the correspondences of every scan's training
+views are precomputed (:mod:`headprep.train.precompute`; cached under
+``<stage-1 run>/precompute/`` unless ``stage2.precompute_dir`` says otherwise; keyed by the
+stage-1 weights, so every stage-2 run from the same checkpoint shares them), and only
+z_detail, z_color, N and T train. With a **stage-2** checkpoint the run resumes exactly
+(model, optimiser, RNG, step) in that checkpoint's run folder.
+
+Run folder (as stage 1): ``config.toml``, ``dataset.json``, ``metrics.csv``,
+``checkpoints/step_*.pt`` + ``last.pt``, plus ``init.json`` (the stage-1 checkpoint, its
+weights' hash and the precompute folder). Each step: ``stage2.batch_size`` scans per
+process, their surface samples and one random view each, the stage-2 losses
+(:mod:`headprep.model.losses_fine`), backward, clipping, Adam on the stage-2 parameters.
+DDP as in stage 1; each rank precomputes its share of the scans, then all read the cache.
+
+Errors: E713 a non-finite loss; E717 stage 2 cannot start (no or wrong checkpoint, scans
+without views, scan list differs from the checkpoint's).
+"""
+
+import logging
+import math
+import time
+from functools import partial
+from pathlib import Path
+
+import torch
+from torch.utils.data import DataLoader
+
+from headprep.artifacts import read_json, write_json
+from headprep.console import CONSOLE
+from headprep.errors import StageError
+from headprep.flame.model import FlameModel
+from headprep.model.ganhead_full import GANHeadFull, coarse_state_hash
+from headprep.train import ddp
+from headprep.train.checkpoint import load_checkpoint, restore
+from headprep.train.dataset import Stage1Dataset, StepSampler
+from headprep.train.precompute import cached_correspondences
+from headprep.train.run_config import Stage1RunConfig
+from headprep.train.runlog import MetricsLog, make_run_dir, train_progress, write_run_header
+from headprep.train.stage1 import TrainResult, _checkpoint
+from headprep.train.stage2_data import Stage2Dataset, collate2
+
+log = logging.getLogger("headprep")
+
+STAGE2_FIELDS = (
+    "step",
+    "epoch",
+    "steps_per_s",
+    "loss",
+    "rgb_2d",
+    "normal_2d",
+    "color_3d",
+    "normal_3d",
+    "reg_detail",
+    "reg_color",
+    "cos_3d",
+    "frac_root",
+    "frac_pixels",
+    "time",
+)
+
+
+def checkpoint_stage(state: dict) -> int:
+    """1 or 2: the training stage a loaded checkpoint was written by."""
+    return int(state.get("run_config", {}).get("train", {}).get("stage", 1))
+
+
+def total_steps2(cfg: Stage1RunConfig, n_scans: int, world_size: int) -> int:
+    s2 = cfg.stage2
+    if s2.max_steps is not None:
+        return s2.max_steps
+    return math.ceil(s2.max_epochs * n_scans * s2.passes_per_epoch / (s2.batch_size * world_size))
+
+
+def _precompute_dir(cfg: Stage1RunConfig, init_path: Path, run_dir: Path | None) -> Path:
+    if cfg.stage2.precompute_dir:
+        return Path(cfg.stage2.precompute_dir)
+    stage1_run = init_path.resolve().parent.parent
+    if (stage1_run / "config.toml").is_file():
+        return stage1_run / "precompute"
+    return (run_dir or Path(cfg.runs_dir)) / "precompute"
+
+
+def _start_error(msg: str, hint: str) -> StageError:
+    return StageError("E717", msg, hint)
+
+
+def train_stage2(
+    cfg: Stage1RunConfig,
+    dataset: Stage1Dataset,
+    flame: FlameModel,
+    *,
+    checkpoint: str | Path | None,
+    run_dir: str | Path | None = None,
+    write_run: bool = True,
+) -> TrainResult:
+    """Train stage 2 from a stage-1 checkpoint, or resume it from a stage-2 checkpoint.
+
+    Args:
+        cfg: the resolved run config (``cfg.stage2`` holds the stage-2 settings).
+        dataset: the scans of the stage-1 run, in the same order, with training views.
+        flame: the FLAME-format model (FLAME frame).
+        checkpoint: a stage-1 checkpoint (start) or a stage-2 checkpoint (resume).
+        run_dir: where to write (default: a new run folder, or the resumed one).
+        write_run: False skips the run folder, CSV and checkpoints (benchmarks).
+
+    Returns:
+        A :class:`~headprep.train.stage1.TrainResult` (``stage`` 2; ``model`` the
+        :class:`GANHeadFull`).
+    """
+    s2, tc = cfg.stage2, cfg.train
+    if checkpoint is None:
+        raise _start_error(
+            "stage 2 needs the stage-1 model", "pass --resume runs/<stage-1 run>/checkpoints/last.pt"
+        )
+    if len(dataset) == 0:
+        raise StageError("E714", "no scans to train on", "check the manifest and run 'headprep sample'")
+    if not dataset.scan(0).has_views:  # the others are checked by the precompute (E716)
+        raise _start_error(
+            f"scan {dataset.scan_ids[0]!r} has no training views",
+            "stage 2 needs the sample stage's views (or data.n_views > 0 for synthetic data)",
+        )
+    info = ddp.init_distributed(tc.device)
+    state = load_checkpoint(checkpoint, info.device)
+    stage = checkpoint_stage(state)
+    if state["scan_ids"] != dataset.scan_ids:
+        raise _start_error(
+            f"checkpoint {checkpoint} was trained on other scans ({len(state['scan_ids'])} rows) "
+            f"than this run's {len(dataset)}",
+            "use the stage-1 run's data settings (its config.toml)",
+        )
+    torch.manual_seed(tc.seed)
+    model = GANHeadFull(cfg.model, flame, len(dataset), tc).to(info.device)
+    model.stage2_cfg = s2
+    key = dataset.key()
+    start = 0
+    init_info = {}
+    resumed_dir = Path(checkpoint).parent.parent
+    if stage == 1:
+        if state["dataset_key"] != key:
+            log.debug("stage-1 dataset key differs (views added, skin targets dropped, or data changed)")
+        restore(state, model.coarse, rng=False)
+        with torch.no_grad():
+            for i in range(len(dataset)):
+                model.train_betas[i] = torch.tensor(dataset.scan(i).flame["betas"], dtype=torch.float32)
+        init_info = {"stage1_checkpoint": str(Path(checkpoint).resolve())}
+    model.freeze_coarse()
+    model.coarse.deformer.cfg = model.coarse.deformer.cfg.model_copy(update={"max_steps": s2.broyden_steps})
+    opt = torch.optim.Adam(model.fine_parameters(), lr=s2.lr, betas=tuple(s2.adam_betas))
+    if stage == 2:
+        start = restore(state, model, opt, dataset_key=key)
+        init_file = resumed_dir / "init.json"
+        init_info = read_json(init_file) if init_file.is_file() else {}
+    model_hash = coarse_state_hash(model.coarse)
+    out_dir = None
+    if write_run and info.is_main:
+        if run_dir is not None:
+            out_dir = Path(run_dir)
+            out_dir.mkdir(parents=True, exist_ok=True)
+        elif stage == 2 and (resumed_dir / "config.toml").is_file():
+            out_dir = resumed_dir
+        else:
+            out_dir = make_run_dir(cfg.runs_dir)
+    init_path = Path(init_info.get("stage1_checkpoint", checkpoint))
+    pre_dir = Path(init_info["precompute_dir"]) if "precompute_dir" in init_info else None
+    if pre_dir is None or cfg.stage2.precompute_dir:
+        pre_dir = _precompute_dir(cfg, init_path, out_dir)
+    init_info |= {"coarse_hash": model_hash, "precompute_dir": str(pre_dir)}
+    # precompute: each rank its share, then everyone reads the cache lazily
+    t0 = time.perf_counter()
+    for i in range(info.rank, len(dataset), info.world_size):
+        cached_correspondences(model.coarse, i, dataset.scan(i), s2.precompute, pre_dir, model_hash)
+    ddp.barrier(info)
+    log.info("precompute: %d scans in %.1fs (%s)", len(dataset), time.perf_counter() - t0, pre_dir)
+    loaders = [
+        partial(_load_corr, dataset, i, s2.precompute, pre_dir, model_hash) for i in range(len(dataset))
+    ]
+    data2 = Stage2Dataset(dataset, loaders, s2.surface_points, s2.pixels_per_view)
+    run_cfg = cfg.model_dump(mode="json")
+    metrics_log = None
+    if out_dir is not None:
+        write_run_header(out_dir, run_cfg, key, dataset.scan_ids)
+        write_json(out_dir / "init.json", init_info)
+        metrics_log = MetricsLog(out_dir / "metrics.csv", STAGE2_FIELDS)
+        metrics_log.truncate_after(start)
+    end = total_steps2(cfg, len(dataset), info.world_size)
+    net = ddp.wrap(model, info)
+    sampler = StepSampler(
+        len(dataset), s2.batch_size, s2.passes_per_epoch, tc.seed, start, end, info.rank, info.world_size
+    )
+    loader = DataLoader(data2, batch_sampler=sampler, collate_fn=collate2, num_workers=tc.num_workers)
+    result = TrainResult(model=model, step=start, run_dir=out_dir, stage=2)
+    progress = train_progress(CONSOLE, tc.progress and info.is_main and CONSOLE.is_terminal)
+    t_window, n_window = time.perf_counter(), 0
+    model.train()
+    with progress:
+        task = progress.add_task(f"stage 2 ({cfg.name})", total=end, completed=start, rate="-", loss="-")
+        for step, batch in zip(range(start, end), loader):
+            out = net(batch.to(info.device))
+            loss = out["loss"]
+            if ddp.any_across(not bool(torch.isfinite(loss)), info):
+                raise StageError(
+                    "E713",
+                    f"non-finite stage-2 loss at step {step} ({ {k: float(v) for k, v in out.items()} })",
+                    "lower stage2.lr or resume from an earlier checkpoint",
+                )
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            if s2.grad_clip > 0:
+                torch.nn.utils.clip_grad_norm_(model.fine_parameters(), s2.grad_clip)
+            opt.step()
+            model.fine_trained.fill_(True)
+            done = step + 1
+            n_window += 1
+            if done % s2.log_every == 0 or done == end:
+                rate = n_window / max(time.perf_counter() - t_window, 1e-9)
+                names = sorted(out)
+                vals = ddp.mean_across(torch.stack([out[k].detach().float() for k in names]), info).tolist()
+                epoch = sampler.epoch_of(step)
+                result.metrics = {"step": done, "epoch": epoch, "steps_per_s": rate, **dict(zip(names, vals))}
+                if metrics_log is not None:
+                    row = {k: f"{v:.6g}" for k, v in zip(names, vals)}
+                    metrics_log.write(
+                        {
+                            "step": done,
+                            "epoch": epoch,
+                            "steps_per_s": round(rate, 4),
+                            **row,
+                            "time": round(time.time(), 3),
+                        }
+                    )
+                progress.update(task, rate=f"{rate:.2f}", loss=f"{result.metrics['loss']:.4f}")
+                t_window, n_window = time.perf_counter(), 0
+            progress.update(task, completed=done)
+            if out_dir is not None and (done % s2.checkpoint_every == 0 or done == end):
+                result.last_checkpoint = _checkpoint(
+                    out_dir, model, opt, done, run_cfg, key, dataset.scan_ids
+                )
+            result.step = done
+    ddp.barrier(info)
+    return result
+
+
+def _load_corr(dataset: Stage1Dataset, i: int, cfg, pre_dir: Path, model_hash: str):
+    """Read scan i's correspondences from the cache (they were computed before training)."""
+    corr = cached_correspondences(None, i, dataset.scan(i), cfg, pre_dir, model_hash, compute=False)
+    if corr is None:
+        raise StageError(
+            "E716",
+            f"precomputed correspondences of scan {dataset.scan_ids[i]!r} vanished from {pre_dir}",
+            "do not delete the precompute folder during training; restart the run",
+        )
+    return corr
