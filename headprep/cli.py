@@ -382,12 +382,16 @@ def demo_cli(out: Annotated[Path, typer.Option("--out", help="output folder")] =
              scans: Annotated[int, typer.Option("--scans", help="number of demo scans")] = 6,
              seed: Annotated[int, typer.Option("--seed")] = 0,
              workers: WorkersOpt = 1,
-             build_only: Annotated[bool, typer.Option("--build-only", help="only write the data")] = False) -> None:
-    """Build the embedded demo data (stand-in FLAME scans + truth) and run every built stage on it."""
+             build_only: Annotated[bool, typer.Option("--build-only", help="only write the data")] = False,
+             no_model: Annotated[bool, typer.Option("--no-model", help="stop after the data stages (no training)")] = False,
+             train_steps: Annotated[int, typer.Option("--train-steps", help="stage-1 steps of the tiny model")] = 200) -> None:
+    """Build the demo data (stand-in FLAME scans + truth), run every stage, train a tiny GANHead,
+    generate, animate, fit the held-out scan, evaluate and write demo-out/report.html."""
     from headprep.console import CONSOLE
     from headprep.demo_run import run_demo
     try:
-        code = run_demo(out, scans, seed, workers or 1, build_only, CONSOLE)
+        code = run_demo(out, scans, seed, workers or 1, build_only, CONSOLE, model=not no_model,
+                        train_steps=train_steps)
     except HeadprepError as exc:
         _fail(exc)
     raise typer.Exit(code=code)

@@ -24,13 +24,29 @@ from headprep.stages import built_stages, get_spec
 PRESET = Path(__file__).resolve().parent.parent / "pipelines" / "demo.toml"
 
 
-def run_demo(out: Path, n_scans: int, seed: int, workers: int, build_only: bool, console: Console) -> int:
+def run_demo(
+    out: Path,
+    n_scans: int,
+    seed: int,
+    workers: int,
+    build_only: bool,
+    console: Console,
+    model: bool = True,
+    train_steps: int = 200,
+    stage2_steps: int = 100,
+) -> int:
+    """Build the demo data, run every stage, then (``model``) the GANHead half: stage-1 and
+    stage-2 training (tiny config), generate, animate, fit-scan on the held-out scan,
+    evaluate and the HTML report. Returns the exit code."""
     from headprep.demo import build_demo
 
     out = Path(out)
     console.rule("demo data")
     build_demo(out, n_scans=n_scans, seed=seed)
-    console.print(f"wrote {n_scans} scans, manifest and ground truth to {out}")
+    _hold_out_last(out / "manifest.csv")
+    console.print(
+        f"wrote {n_scans} scans, manifest and ground truth to {out} (the last scan is split 'test')"
+    )
     if build_only:
         return 0
     cfg = load_config(PRESET if PRESET.is_file() else None)
@@ -44,7 +60,108 @@ def run_demo(out: Path, n_scans: int, seed: int, workers: int, build_only: bool,
     errors = measure(cfg, manifest, cache_root, rows, out / "ground_truth", stages)
     print_errors(console, errors)
     (out / "report.txt").write_text(_errors_text(errors))
-    return 0 if all(s.ok for s in summaries) else 1
+    code = 0 if all(s.ok for s in summaries) else 1
+    if model and "skin-targets" in stages:
+        code = max(code, run_model_demo(out, console, train_steps, stage2_steps))
+    return code
+
+
+def _hold_out_last(manifest_path: Path) -> None:
+    """Mark the last demo scan as the unseen test scan (trained on: the others)."""
+    import dataclasses
+
+    from headprep.manifest import write_manifest
+
+    m = read_manifest(manifest_path)
+    rows = m.sorted_rows()
+    if len(rows) >= 3:
+        rows[-1] = dataclasses.replace(rows[-1], split="test")
+    write_manifest(rows, manifest_path)
+
+
+def _cli(console: Console, title: str, *args: str) -> bool:
+    import subprocess
+    import sys
+
+    console.rule(title)
+    console.print("headprep " + " ".join(args), style="dim")
+    res = subprocess.run([sys.executable, "-m", "headprep", *args])
+    if res.returncode != 0:
+        console.print(f"[red]{title} failed (exit {res.returncode}); stopping the demo here[/red]")
+    return res.returncode == 0
+
+
+def _newest_run(runs: Path, before: set[Path]) -> Path | None:
+    new = [p for p in runs.glob("*") if p.is_dir() and p not in before]
+    return max(new, key=lambda p: p.stat().st_mtime) if new else None
+
+
+def run_model_demo(out: Path, console: Console, train_steps: int, stage2_steps: int) -> int:
+    """The GANHead half of the demo, through the same commands a user runs."""
+    root = Path(__file__).resolve().parent.parent
+    tiny = str(root / "pipelines" / "train_tiny.toml")
+    runs = out / "runs"
+    runs.mkdir(exist_ok=True)
+    data = [
+        "--manifest",
+        str(out / "manifest.csv"),
+        "--cache",
+        str(out / "cache"),
+        "--set",
+        "data.source=cache",
+        "--set",
+        f"data.pipeline={PRESET}",
+        "--set",
+        f"runs_dir={runs}",
+    ]
+    before = set(runs.glob("*"))
+    if not _cli(
+        console, "train stage 1", "train", "--config", tiny, *data, "--set", f"train.max_steps={train_steps}"
+    ):
+        return 1
+    run1 = _newest_run(runs, before)
+    before = set(runs.glob("*"))
+    if not _cli(
+        console,
+        "train stage 2",
+        "train",
+        "--config",
+        tiny,
+        *data,
+        "--set",
+        "train.stage=2",
+        "--set",
+        f"stage2.max_steps={stage2_steps}",
+        "--resume",
+        str(run1 / "checkpoints" / "last.pt"),
+    ):
+        return 1
+    run2 = _newest_run(runs, before)
+    ckpt = str(run2 / "checkpoints" / "last.pt")
+    train_ids = [r.scan_id for r in read_manifest(out / "manifest.csv").sorted_rows() if r.split == "train"]
+    m = str(out / "manifest.csv")
+    cache = str(out / "cache")
+    # fmt: off
+    steps = [
+        ("generate", "generate", "--checkpoint", ckpt, "--out", str(run2 / "generated"), "--n", "2"),
+        ("interpolate", "generate", "--checkpoint", ckpt, "--out", str(run2 / "interpolated"),
+         "--interpolate", train_ids[0], train_ids[1], "--steps", "3"),
+        ("animate", "animate", "--checkpoint", ckpt, "--scan", train_ids[0], "--jaw", "0.25",
+         "--out", str(run2 / "animated")),
+        ("fit-scan (held-out scan)", "fit-scan", "--checkpoint", ckpt, "--manifest", m, "--cache", cache,
+         "--config", str(PRESET), "--split", "test", "--out", str(out / "fit_scan")),
+        ("evaluate", "evaluate", "--config", str(PRESET), "--manifest", m, "--cache", cache,
+         "--recon", str(out / "fit_scan")),
+        ("report", "report", "--config", str(PRESET), "--manifest", m, "--cache", cache, "--runs", str(runs),
+         "--out", str(out / "report.html")),
+    ]
+    # fmt: on
+    for title, *args in steps:
+        if not _cli(console, title, *args):
+            return 1
+    console.rule("demo done")
+    console.print(f"open {out / 'report.html'} for the whole run")
+    return 0
 
 
 def measure(cfg, manifest, cache_root: Path, rows, truth_dir: Path, stages: list[str]) -> dict[str, dict]:

@@ -101,7 +101,7 @@ class Stage2Dataset(Dataset):
             "surf_points": torch.from_numpy(np.asarray(s.surface_points[surf], np.float32)),
             "surf_normals": torch.from_numpy(np.asarray(s.surface_normals[surf], np.float32)),
             "surf_colors": torch.from_numpy(np.asarray(s.surface_colors[surf], np.float32)),
-            "view_orient": torch.from_numpy(np.asarray(s.view_global_orient[k], np.float64)),
+            "view_orient": torch.from_numpy(np.array(s.view_global_orient[k], np.float64)),
             "pix_canonical": torch.from_numpy(canon),
             "pix_rgb": torch.from_numpy(rgb),
             "pix_normal": torch.from_numpy(nrm),
