@@ -34,10 +34,14 @@ def run_demo(
     model: bool = True,
     train_steps: int = 200,
     stage2_steps: int = 100,
+    resolution: int = 256,
+    fit_steps: int = 300,
 ) -> int:
     """Build the demo data, run every stage, then (``model``) the GANHead half: stage-1 and
     stage-2 training (tiny config), generate, animate, fit-scan on the held-out scan,
-    evaluate and the HTML report. Returns the exit code."""
+    evaluate and the HTML report. ``resolution`` (marching-cubes cells per axis of generate,
+    animate and fit-scan) and ``fit_steps`` (fit-scan Adam steps) shorten it for tests.
+    Returns the exit code."""
     from headprep.demo import build_demo
 
     out = Path(out)
@@ -62,7 +66,7 @@ def run_demo(
     (out / "report.txt").write_text(_errors_text(errors))
     code = 0 if all(s.ok for s in summaries) else 1
     if model and "skin-targets" in stages:
-        code = max(code, run_model_demo(out, console, train_steps, stage2_steps))
+        code = max(code, run_model_demo(out, console, train_steps, stage2_steps, resolution, fit_steps))
     return code
 
 
@@ -96,7 +100,14 @@ def _newest_run(runs: Path, before: set[Path]) -> Path | None:
     return max(new, key=lambda p: p.stat().st_mtime) if new else None
 
 
-def run_model_demo(out: Path, console: Console, train_steps: int, stage2_steps: int) -> int:
+def run_model_demo(
+    out: Path,
+    console: Console,
+    train_steps: int,
+    stage2_steps: int,
+    resolution: int = 256,
+    fit_steps: int = 300,
+) -> int:
     """The GANHead half of the demo, through the same commands a user runs."""
     root = Path(__file__).resolve().parent.parent
     tiny = str(root / "pipelines" / "train_tiny.toml")
@@ -141,15 +152,17 @@ def run_model_demo(out: Path, console: Console, train_steps: int, stage2_steps: 
     train_ids = [r.scan_id for r in read_manifest(out / "manifest.csv").sorted_rows() if r.split == "train"]
     m = str(out / "manifest.csv")
     cache = str(out / "cache")
+    res = ["--resolution", str(resolution)]
     # fmt: off
     steps = [
-        ("generate", "generate", "--checkpoint", ckpt, "--out", str(run2 / "generated"), "--n", "2"),
+        ("generate", "generate", "--checkpoint", ckpt, "--out", str(run2 / "generated"), "--n", "2", *res),
         ("interpolate", "generate", "--checkpoint", ckpt, "--out", str(run2 / "interpolated"),
-         "--interpolate", train_ids[0], train_ids[1], "--steps", "3"),
+         "--interpolate", train_ids[0], train_ids[1], "--steps", "3", *res),
         ("animate", "animate", "--checkpoint", ckpt, "--scan", train_ids[0], "--jaw", "0.25",
-         "--out", str(run2 / "animated")),
+         "--out", str(run2 / "animated"), *res),
         ("fit-scan (held-out scan)", "fit-scan", "--checkpoint", ckpt, "--manifest", m, "--cache", cache,
-         "--config", str(PRESET), "--split", "test", "--out", str(out / "fit_scan")),
+         "--config", str(PRESET), "--split", "test", "--out", str(out / "fit_scan"), *res,
+         "--steps", str(fit_steps)),
         ("evaluate", "evaluate", "--config", str(PRESET), "--manifest", m, "--cache", cache,
          "--recon", str(out / "fit_scan")),
         ("report", "report", "--config", str(PRESET), "--manifest", m, "--cache", cache, "--runs", str(runs),

@@ -18,7 +18,8 @@ centred). Frames come from
 
 Output: ``OUT/frame_TTTT.ply`` (training frame, colours and normals) and
 ``OUT/frame_TTTT.png`` (front view: unlit colour | normal map) per frame, and
-``OUT/animate.json``. Errors: E718 an unreadable sequence or a malformed option.
+``OUT/animate.json``. Errors: E718 an unreadable sequence, a malformed option, or a frame
+value of the wrong length (expression 50, poses 3) or not finite.
 """
 
 import json
@@ -97,6 +98,22 @@ def _frames_from_arrays(arrays: dict, source: str) -> list[dict[str, np.ndarray]
     return frames
 
 
+def check_frame(frame: dict[str, np.ndarray], where: str = "frame") -> None:
+    """E718 unless every named value has its FLAME length (``PARAM_SIZES``) and is finite."""
+    for k, v in frame.items():
+        if k not in PARAM_SIZES:
+            continue
+        v = np.asarray(v, np.float64)
+        if v.ndim != 1 or len(v) != PARAM_SIZES[k]:
+            raise _bad(
+                f"{where}: {k} has shape {v.shape}, expected ({PARAM_SIZES[k]},)",
+                f"give {k} as {PARAM_SIZES[k]} values per frame (an (n,) or (T, n) array)",
+            )
+        if not np.isfinite(v).all():
+            bad = np.flatnonzero(~np.isfinite(v)).tolist()
+            raise _bad(f"{where}: {k} is not finite at component(s) {bad}", "replace NaN / inf values")
+
+
 def load_sequence(path: str | Path) -> list[dict[str, np.ndarray]]:
     """Frames of named FLAME parameters from an npz / folder / JSON file (module docstring)."""
     path = Path(path)
@@ -109,10 +126,14 @@ def load_sequence(path: str | Path) -> list[dict[str, np.ndarray]]:
             data = json.loads(path.read_text())
             frames = data["frames"] if isinstance(data, dict) and "frames" in data else data
             frames = frames if isinstance(frames, list) else [frames]
-            return [f for fr in frames for f in _frames_from_arrays(fr, str(path))]
-        return _frames_from_arrays(dict(load_npz(path)), str(path))
+            out = [f for fr in frames for f in _frames_from_arrays(fr, str(path))]
+        else:
+            out = _frames_from_arrays(dict(load_npz(path)), str(path))
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise _bad(f"sequence file {path} is unreadable: {exc}", "see 'headprep animate --help'") from exc
+    for t, f in enumerate(out):
+        check_frame(f, f"sequence {path} frame {t}")
+    return out
 
 
 def cli_frame(jaw=None, neck=None, global_orient=None, leye=None, reye=None, expression=None) -> dict:
@@ -135,7 +156,9 @@ def cli_frame(jaw=None, neck=None, global_orient=None, leye=None, reye=None, exp
 def animate_meshes(
     lm: LoadedModel, av: Avatar, frames: list[dict[str, np.ndarray]], mesh_cfg: MeshConfig
 ) -> list[AvatarMesh]:
-    """One posed mesh per frame (the canonical mesh is extracted once)."""
+    """One posed mesh per frame (the canonical mesh is extracted once; E718 for a malformed frame)."""
+    for t, f in enumerate(frames):
+        check_frame(f, f"frame {t}")
     mesh, _ = canonical_avatar(lm, av, mesh_cfg)
     return [pose_avatar(lm, av, mesh, f) for f in frames]
 

@@ -27,6 +27,7 @@ import torch
 from headprep.artifacts import load_npz, save_npz
 from headprep.errors import StageError
 from headprep.flame.model import FlameModel
+from headprep.infer.config_diff import weight_config_diff
 from headprep.model.ganhead_full import GANHeadFull
 from headprep.train.checkpoint import load_checkpoint
 from headprep.train.run_config import Stage1RunConfig
@@ -94,13 +95,21 @@ def load_model(path: str | Path, flame: FlameModel | None = None, device: str = 
         flame = get_flame(cfg.flame)
     stage = checkpoint_stage(state)
     model = GANHeadFull(cfg.model, flame, len(state["scan_ids"]), cfg.train)
+    target = model if stage == 2 else model.coarse
     try:
-        (model if stage == 2 else model.coarse).load_state_dict(state["model"])
+        target.load_state_dict(state["model"])
     except RuntimeError as exc:
+        pre = "" if stage == 2 else "coarse."
+        diff = weight_config_diff(
+            {pre + k: v for k, v in state["model"].items()},
+            {pre + k: v for k, v in target.state_dict().items()},
+        )
         raise StageError(
             "E718",
-            f"checkpoint {path} does not fit its own model config: {str(exc).splitlines()[0]}",
-            "was it written by another headprep version, or with another FLAME model?",
+            f"checkpoint {path} (stage {stage}, config {cfg.name!r}) does not fit its own model config; "
+            f"differing keys: {'; '.join(diff) or str(exc).splitlines()[0]}",
+            "the weights come from a run with other model sizes (or another FLAME model): use that run's "
+            "checkpoint with its own config, or retrain",
         ) from exc
     model.to(dev).eval()
     for p in model.parameters():
