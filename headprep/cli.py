@@ -384,7 +384,7 @@ def demo_cli(out: Annotated[Path, typer.Option("--out", help="output folder")] =
              workers: WorkersOpt = 1,
              build_only: Annotated[bool, typer.Option("--build-only", help="only write the data")] = False,
              no_model: Annotated[bool, typer.Option("--no-model", help="stop after the data stages (no training)")] = False,
-             train_steps: Annotated[int, typer.Option("--train-steps", help="stage-1 steps of the tiny model")] = 200) -> None:
+             train_steps: Annotated[int, typer.Option("--train-steps", help="stage-1 steps of the tiny model (~400 localise the jaw)")] = 400) -> None:
     """Build the demo data (stand-in FLAME scans + truth), run every stage, train a tiny GANHead,
     generate, animate, fit the held-out scan, evaluate and write demo-out/report.html."""
     from headprep.console import CONSOLE

@@ -32,7 +32,7 @@ def run_demo(
     build_only: bool,
     console: Console,
     model: bool = True,
-    train_steps: int = 200,
+    train_steps: int = 400,
     stage2_steps: int = 100,
     resolution: int = 256,
     fit_steps: int = 300,

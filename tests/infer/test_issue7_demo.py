@@ -35,7 +35,7 @@ from headprep.train.stage2_config import MeshConfig
 
 pytestmark = pytest.mark.slow
 
-TRAIN_STEPS = 40
+TRAIN_STEPS = 400  # the skinning net localises the jaw after ~400 tiny-model steps (200: scalp 1.75 mm)
 STAGE2_STEPS = 20
 RESOLUTION = 96
 FIT_STEPS = 60
@@ -118,15 +118,6 @@ def _nearest(avatar_vertices: np.ndarray, flame_vertices: np.ndarray) -> np.ndar
     return np.unique(idx[d < MATCH_UNITS])
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="tiny-model skinning net C is not localised after TRAIN_STEPS=40 stage-1 steps: its jaw weight is "
-    "~0.13 everywhere (scalp and chin alike; zero-initialised logits = uniform weights at start), so the jaw "
-    "rotates the whole head: chin 1.8 mm, scalp max 5.4 mm. Measured on the demo cache: 200 steps give chin "
-    "9.5 mm, scalp max 1.75 mm / mean 0.88 mm (jaw weight on the scalp 0.03, on the chin 0.72); 400 steps "
-    "pass: chin 10.7 mm down, scalp max 0.77 mm (jaw weight scalp 0.009, chin 0.85), too slow for this "
-    "fixture. Strict: remove this mark when the fixture's model passes.",
-)
 def test_opening_the_jaw_moves_the_chin_and_not_the_scalp(demo):
     lm = load_model(demo.run2 / "checkpoints" / "last.pt", device="cpu")
     av = training_avatar(lm, _rows(demo, "train")[0].scan_id)
