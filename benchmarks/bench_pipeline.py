@@ -1,0 +1,453 @@
+"""Whole-pipeline throughput on the demo data (render -> landmarks -> fit-flame -> sample ->
+skin-targets), the primitive floor of the same work, and the 1 -> 2 worker scaling.
+
+1. **Pipeline**: for every ``--scans`` size and ``--workers`` count, the CLI
+   (``headprep run --manifest M --cache C --config pipelines/demo.toml --until skin-targets
+   --workers N``) as a child process on a fresh cache: wall seconds (process start to exit,
+   start-up included), the stage walls of the run summary (``<cache>/runs/*.json``), scans
+   per minute, CPU seconds of the whole process tree (``os.wait4`` rusage), peak RSS per
+   process (``VmHWM`` sampled from ``/proc`` every 0.25 s; psutil is not installed) and the
+   rusage max RSS of the tree, cache bytes per stage and file kind, the load average before
+   and after.
+2. **Floor** (``--floor-scans K``, a child process, one process, in-process executor): the
+   library primitives timed where the pipeline calls them (see ``pipeline_probe.py``) on K
+   scans after one warm-up scan: render backend calls, dlib detection + 68 predictor, the
+   fit's LM solver (with its closest-point queries), ``igl.fast_winding_number`` on the
+   occupancy points, the skin-targets AABB build + squared distances. Also the runner's
+   non-primitive steps (keys, loads, saves, QA images, fsync) and the one-off start-up costs
+   of a worker (imports, FLAME stand-in build, dlib model load, GL context).
+   ``overhead = pipeline s/scan (1 worker) / floor s/scan - 1``.
+3. **Scaling**: speed-up of 2 workers over 1 per data size.
+
+Every child runs with OMP / MKL / OpenBLAS at 1 thread (the pool workers pin themselves too).
+Demo data are built once per invocation for the largest size (not timed); smaller sizes
+use the first N scans of it.
+
+Run: ``.venv/bin/python benchmarks/bench_pipeline.py --scans 8 32 --workers 1 2
+[--floor-scans 3] [--work DIR] [--json OUT.json]``; tables from saved results (several runs
+merged): ``.venv/bin/python benchmarks/bench_pipeline.py --report A.json B.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import pipeline_probe as pp  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+PY = ROOT / ".venv" / "bin" / "python"
+CLI = ROOT / ".venv" / "bin" / "headprep"
+CONFIG = ROOT / "pipelines" / "demo.toml"
+STAGES = ("render", "landmarks", "fit-flame", "sample", "skin-targets")
+THREAD_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+MiB = 1024 * 1024
+
+
+def child_env() -> dict[str, str]:
+    return {**os.environ, **THREAD_ENV}
+
+
+def uptime() -> str:
+    try:
+        return subprocess.run(["uptime"], capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "load average: " + ", ".join(f"{x:.2f}" for x in os.getloadavg())
+
+
+# --------------------------------------------------------------------------- data
+
+
+def ensure_demo(work: Path, n: int, seed: int) -> Path:
+    """The demo set of ``n`` scans under ``work`` (built in a child process unless present)."""
+    root = work / f"demo-{n}-seed{seed}"
+    if (root / "manifest.csv").is_file():
+        return root
+    t0 = time.perf_counter()
+    code = (
+        "from pathlib import Path; from headprep.demo import build_demo; "
+        f"build_demo(Path({str(root)!r}), {n}, {seed})"
+    )
+    subprocess.run([str(PY), "-c", code], check=True, env=child_env())
+    print(f"built demo data: {n} scans in {time.perf_counter() - t0:.0f} s ({root})", flush=True)
+    return root
+
+
+def subset_manifest(root: Path, n: int) -> Path:
+    """``manifest-<n>.csv`` next to ``manifest.csv`` with its first ``n`` rows (scan-id order)."""
+    lines = (root / "manifest.csv").read_text().splitlines()
+    rows = sorted(lines[1:])
+    if len(rows) < n:
+        raise SystemExit(f"{root} holds {len(rows)} scans, {n} requested")
+    path = root / f"manifest-{n}.csv"
+    path.write_text("\n".join([lines[0], *rows[:n]]) + "\n")
+    return path
+
+
+# --------------------------------------------------------------------------- part 1
+
+
+def run_cli(manifest: Path, cache: Path, n: int, workers: int, log: Path) -> dict:
+    """One ``headprep run`` on a fresh cache, watched from outside."""
+    if cache.exists():
+        shutil.rmtree(cache)
+    cmd = [
+        str(CLI), "run", "--manifest", str(manifest), "--cache", str(cache), "--config", str(CONFIG),
+        "--until", "skin-targets", "--workers", str(workers),
+    ]  # fmt: skip
+    load0, up0 = os.getloadavg(), uptime()
+    with open(log, "w") as fh:
+        t0 = time.perf_counter()
+        p = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, env=child_env(), cwd=ROOT)
+        watch = pp.ProcTree(p.pid)
+        watch.start()
+        _, status, ru = os.wait4(p.pid, 0)
+        wall = time.perf_counter() - t0
+        p.returncode = os.waitstatus_to_exitcode(status)
+    procs = watch.stop()
+    load1, up1 = os.getloadavg(), uptime()
+    runs = sorted((cache / "runs").glob("*.json"))
+    summary = json.loads(runs[-1].read_text()) if runs else {"stages": []}
+    stage_wall = {s["stage"]: s["wall_s"] for s in summary["stages"]}
+    return {
+        "scans": n,
+        "workers": workers,
+        "rc": p.returncode,
+        "command": " ".join(cmd),
+        "wall_s": wall,
+        "cpu_s": ru.ru_utime + ru.ru_stime,
+        "ru_maxrss_kb": ru.ru_maxrss,
+        "procs": sorted(procs.values(), key=lambda d: (d["role"], -d["hwm_kb"])),
+        "rss_by_stage_kb": rss_by_stage(procs, stage_wall, wall, workers),
+        "stage_wall_s": stage_wall,
+        "computed": {s["stage"]: s["computed"] for s in summary["stages"]},
+        "failed": sum(len(s["failed"]) + len(s["blocked"]) for s in summary["stages"]),
+        "load_before": load0,
+        "load_after": load1,
+        "uptime_before": up0,
+        "uptime_after": up1,
+        "cache_bytes": pp.cache_sizes(cache),
+    }
+
+
+def rss_by_stage(procs: dict, stage_wall: dict[str, float], wall: float, workers: int) -> dict:
+    """Per stage, over the processes doing the work (the main with 1 worker, else the pool
+    workers): the largest VmRSS sample inside the stage's window and the largest VmHWM at its
+    end. Windows are placed backwards from the process exit (the stages run back to back and
+    only the summary print and pool shutdown follow them), so they are good to ~1 s."""
+    role = "main" if workers == 1 else "worker"
+    series = [p["series"] for p in procs.values() if p["role"] == role]
+    out, end = {}, wall
+    for stage in reversed(list(stage_wall)):
+        start = end - stage_wall[stage]
+        rss = [r for s in series for t, r, _ in s if start <= t <= end]
+        hwm = [max([h for t, _, h in s if t <= end], default=0) for s in series]
+        out[stage] = {"max_rss_kb": max(rss, default=0), "hwm_at_end_kb": max(hwm, default=0)}
+        end = start
+    return dict(reversed(list(out.items())))
+
+
+# --------------------------------------------------------------------------- part 2
+
+
+def run_floor(manifest: Path, work: Path, k: int) -> dict:
+    """Part 2 in a fresh child process (its start-up costs are measured there)."""
+    cache = work / "cache-floor"
+    if cache.exists():
+        shutil.rmtree(cache)
+    out = work / "floor.json"
+    cmd = [str(PY), __file__, "--floor-worker", str(manifest), str(cache), str(k), str(out)]
+    load0, up0 = os.getloadavg(), uptime()
+    subprocess.run(cmd, check=True, env=child_env(), cwd=ROOT)
+    res = json.loads(out.read_text())
+    res.update(load_before=load0, uptime_before=up0, uptime_after=uptime())
+    shutil.rmtree(cache, ignore_errors=True)
+    return res
+
+
+def floor_worker(argv: list[str]) -> None:
+    manifest, cache, k, out = Path(argv[0]), Path(argv[1]), int(argv[2]), Path(argv[3])
+    res = pp.floor_measure(manifest, CONFIG, cache, k)
+    out.write_text(json.dumps(res, indent=1))
+
+
+def _per_scan(floor: dict) -> dict[tuple[str, str, str], dict]:
+    k = floor["n_scans"]
+    return {
+        (r["stage"], r["kind"], r["name"]): {
+            "calls": r["calls"] / k,
+            "wall_s": r["wall_s"] / k,
+            "cpu_s": r["cpu_s"] / k,
+        }
+        for r in floor["records"]
+    }
+
+
+def floor_sums(floor: dict) -> dict[str, tuple[float, float]]:
+    """Per-scan (wall, CPU) of the floor, the extended floor and the in-process task time."""
+    per = _per_scan(floor)
+
+    def total(names, kind="prim"):
+        sel = [v for (s, kd, n), v in per.items() if kd == kind and n in names]
+        return sum(v["wall_s"] for v in sel), sum(v["cpu_s"] for v in sel)
+
+    f, e = total(pp.FLOOR), total(pp.EXTENDED)
+    task = total(("execute_task (whole task)",), kind="part")
+    return {"floor": f, "extended": (f[0] + e[0], f[1] + e[1]), "in_process": task}
+
+
+# --------------------------------------------------------------------------- tables
+
+
+def _mib(kb: float) -> str:
+    return f"{kb / 1024:.0f}"
+
+
+def table_runs(runs: list[dict]) -> None:
+    print("\n### 1. Pipeline runs (fresh cache each)\n")
+    print(
+        "| scans | workers | wall s | stages s | scans/min | CPU s/scan | CPU/wall | peak RSS main MiB "
+        "| peak RSS per worker MiB | CPU s per worker | rusage max RSS MiB | load 1/5/15 before "
+        "| load 1-min after | failed |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for r in runs:
+        main = [p for p in r["procs"] if p["role"] == "main"]
+        workers = [p for p in r["procs"] if p["role"] == "worker"]
+        stages = sum(r["stage_wall_s"].values())
+        rss_main = _mib(main[0]["hwm_kb"]) if main else "-"
+        rss_w = ", ".join(_mib(p["hwm_kb"]) for p in workers) or "(in main)"
+        cpu_w = ", ".join(f"{p['cpu_s']:.0f}" for p in workers) or "-"
+        load = "/".join(f"{x:.2f}" for x in r["load_before"])
+        failed = f"{r['failed']}" + ("" if r["rc"] == 0 else f" (rc {r['rc']})")
+        print(
+            f"| {r['scans']} | {r['workers']} | {r['wall_s']:.1f} | {stages:.1f} | "
+            f"{60 * r['scans'] / r['wall_s']:.2f} | {r['cpu_s'] / r['scans']:.2f} | "
+            f"{r['cpu_s'] / r['wall_s']:.2f} | {rss_main} | {rss_w} | {cpu_w} | {_mib(r['ru_maxrss_kb'])} | "
+            f"{load} | {r['load_after'][0]:.2f} | {failed} |"
+        )
+
+
+def table_stages(runs: list[dict]) -> None:
+    print("\n### Stage wall s per scan (share of the summed stage walls)\n")
+    print("| scans | workers | " + " | ".join(STAGES) + " |")
+    print("|---|---|" + "---|" * len(STAGES))
+    for r in runs:
+        tot = sum(r["stage_wall_s"].values()) or 1.0
+        walls = [r["stage_wall_s"].get(s, 0.0) for s in STAGES]
+        cells = [f"{w / r['scans']:.2f} ({100 * w / tot:.0f} %)" for w in walls]
+        print(f"| {r['scans']} | {r['workers']} | " + " | ".join(cells) + " |")
+
+
+def table_rss(runs: list[dict]) -> None:
+    print(
+        "\n### Memory by stage, MiB: largest VmRSS sample in the stage / VmHWM at its end (working procs)\n"
+    )
+    print("| scans | workers | " + " | ".join(STAGES) + " |")
+    print("|---|---|" + "---|" * len(STAGES))
+    for r in runs:
+        m = r.get("rss_by_stage_kb", {})
+        cells = [
+            f"{_mib(m[s]['max_rss_kb'])} / {_mib(m[s]['hwm_at_end_kb'])}" if s in m else "-" for s in STAGES
+        ]
+        print(f"| {r['scans']} | {r['workers']} | " + " | ".join(cells) + " |")
+
+
+def table_cache(runs: list[dict]) -> None:
+    r = max(runs, key=lambda r: r["scans"])
+    print(f"\n### Cache bytes per scan (run of {r['scans']} scans, {r['workers']} worker(s)), MB = 1e6 B\n")
+    kinds = sorted({k for v in r["cache_bytes"].values() for k in v})
+    print("| stage | " + " | ".join(kinds) + " | total MB/scan |")
+    print("|---|" + "---|" * (len(kinds) + 1))
+    grand = 0
+    for s in STAGES:
+        b = r["cache_bytes"].get(s, {})
+        grand += sum(b.values())
+        cells = [f"{b.get(k, 0) / r['scans'] / 1e6:.3f}" for k in kinds]
+        print(f"| {s} | " + " | ".join(cells) + f" | {sum(b.values()) / r['scans'] / 1e6:.2f} |")
+    print(f"| all | {' | '.join('' for _ in kinds)} | {grand / r['scans'] / 1e6:.2f} |")
+
+
+def table_scaling(runs: list[dict]) -> None:
+    print("\n### 3. Scaling 1 -> 2 workers\n")
+    print(
+        "| scans | wall s, 1 w | wall s, 2 w | speed-up (wall) | speed-up (stages) | load before (1 w/2 w) |"
+    )
+    print("|---|---|---|---|---|---|")
+    by = {(r["scans"], r["workers"]): r for r in runs}
+    for n in sorted({r["scans"] for r in runs}):
+        a, b = by.get((n, 1)), by.get((n, 2))
+        if not (a and b):
+            continue
+        sa, sb = sum(a["stage_wall_s"].values()), sum(b["stage_wall_s"].values())
+        print(
+            f"| {n} | {a['wall_s']:.1f} | {b['wall_s']:.1f} | {a['wall_s'] / b['wall_s']:.2f} | "
+            f"{sa / sb:.2f} | {a['load_before'][0]:.2f} / {b['load_before'][0]:.2f} |"
+        )
+
+
+def table_floor(floor: dict, runs: list[dict]) -> None:
+    per = _per_scan(floor)
+    k = floor["n_scans"]
+    print(f"\n### 2. Primitive floor per scan (in-process, {k} scans after a warm-up scan)\n")
+    print(
+        f"load before: {floor['load_before'][0]:.2f}; scans {', '.join(floor['scan_ids'])} "
+        f"(warm-up {floor['warmup_scan']})\n"
+    )
+    print("| stage | primitive | calls/scan | wall ms/scan | CPU ms/scan | counted in |")
+    print("|---|---|---|---|---|---|")
+    for s in STAGES:
+        for (st, kind, name), v in sorted(per.items()):
+            if st != s or kind not in ("prim", "nested"):
+                continue
+            where = (
+                "floor"
+                if kind == "prim" and name in pp.FLOOR
+                else "extended"
+                if kind == "prim" and name in pp.EXTENDED
+                else "QA (not floor)"
+                if name in pp.QA_PRIMS
+                else "nested (inside a timed primitive)"
+            )
+            ms = f"{1000 * v['wall_s']:.0f} | {1000 * v['cpu_s']:.0f}"
+            print(f"| {s} | {name} | {v['calls']:.1f} | {ms} | {where} |")
+    sums = floor_sums(floor)
+    (fw, fc), (ew, ec), (tw, tc) = sums["floor"], sums["extended"], sums["in_process"]
+    print("\n| per scan | wall s | CPU s |")
+    print("|---|---|---|")
+    print(f"| floor (the listed primitives) | {fw:.2f} | {fc:.2f} |")
+    print(
+        f"| extended floor (+ render setup, embree lifts, sample views, fit closest) | {ew:.2f} | {ec:.2f} |"
+    )
+    print(f"| in-process pipeline, steady state (sum of execute_task) | {tw:.2f} | {tc:.2f} |")
+    print(f"| in-process overhead vs floor | {tw / fw - 1:+.0%} | {tc / fc - 1:+.0%} |")
+    print(
+        "\n| pipeline run | s/scan (wall) | overhead vs floor, wall | CPU s/scan | overhead vs floor, CPU |"
+    )
+    print("|---|---|---|---|---|")
+    for r in runs:
+        ws, cs = r["wall_s"] / r["scans"], r["cpu_s"] / r["scans"]
+        tag = f"{r['scans']} scans, {r['workers']} worker(s)"
+        note = "" if r["workers"] == 1 else " (throughput: wall / scans)"
+        print(f"| {tag}{note} | {ws:.2f} | {ws / fw - 1:+.0%} | {cs:.2f} | {cs / fc - 1:+.0%} |")
+
+    print("\n### Where the non-primitive time goes (in-process, ms per scan, wall)\n")
+    parts = [
+        "execute_task (whole task)", "stage run()", "keys (scan hash, config)", "cache lookup",
+        "load scan (OBJ + texture)", "get FLAME model (memoised)",
+        "cache write (save + meta + fsync + rename)",
+        "Output.save (all files)", "npz write", "fsync of the entry's files", "QA image build",
+        "QA PNG encode + write", "QA PNG decode (on load)", "PLY export",
+    ]  # fmt: skip
+    loads = [f"load {s} output" for s in STAGES]
+    print("| stage | " + " | ".join(parts) + " | upstream loads | run() minus outer primitives |")
+    print("|---|" + "---|" * (len(parts) + 2))
+    for s in STAGES:
+        cell = {n: v["wall_s"] for (st, kd, n), v in per.items() if st == s and kd == "part"}
+        prims = sum(v["wall_s"] for (st, kd, n), v in per.items() if st == s and kd == "prim")
+        up = sum(cell.get(n, 0.0) for n in loads)
+        print(
+            f"| {s} | "
+            + " | ".join(f"{1000 * cell.get(n, 0.0):.0f}" for n in parts)
+            + f" | {1000 * up:.0f} | {1000 * (cell.get('stage run()', 0.0) - prims):.0f} |"
+        )
+    print("\nOutput.load, best of 3 on one entry (ms), and the decode time of the entry's PNGs:")
+    for s, v in floor["artifacts"].items():
+        ms = f"load {1000 * v['load_wall_s']:.0f} ms, PNG decode {1000 * v['png_decode_wall_s']:.0f} ms"
+        print(f"- {s}: {ms} ({', '.join(v['pngs']) or 'no PNG'})")
+
+    print("\n### Per-process start-up (fresh process, paid once per worker)\n")
+    print("| item | wall s | CPU s |")
+    print("|---|---|---|")
+    for name, v in floor["startup"].items():
+        print(f"| {name} | {v['wall_s']:.2f} | {v['cpu_s']:.2f} |")
+    steady = sum(floor["stage_wall_s"].values()) / k
+    print(f"| first scan after that (warm-up, all 5 stages) | {floor['warmup_wall_s']:.2f} | |")
+    print(f"| a steady-state scan (mean of {k}) | {steady:.2f} | |")
+
+
+def report(results: list[dict]) -> None:
+    runs = sorted(
+        [r for res in results for r in res.get("runs", [])], key=lambda r: (r["scans"], r["workers"])
+    )
+    floors = [res["floor"] for res in results if res.get("floor")]
+    print("\n## headprep pipeline benchmark\n")
+    for res in results:
+        print(f"- {res.get('started', '?')}: {res.get('machine', '')}")
+    if runs:
+        table_runs(runs)
+        table_stages(runs)
+        table_rss(runs)
+        table_cache(runs)
+    if floors:
+        table_floor(floors[-1], runs)
+    if runs:
+        table_scaling(runs)
+
+
+def machine() -> str:
+    import platform
+
+    return f"{platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}, {uptime()}"
+
+
+def main() -> None:
+    if len(sys.argv) > 1 and sys.argv[1] == "--floor-worker":
+        floor_worker(sys.argv[2:])
+        return
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scans", type=int, nargs="+", default=[8, 32])
+    ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--floor-scans", type=int, default=3, help="K scans for part 2 (0: skip it)")
+    ap.add_argument("--seed", type=int, default=0, help="demo data seed")
+    ap.add_argument("--work", type=Path, default=None, help="work folder (default: a new one in /tmp)")
+    ap.add_argument("--json", type=Path, default=None, help="also write the results here")
+    ap.add_argument("--keep-cache", action="store_true", help="keep each run's cache")
+    ap.add_argument("--report", type=Path, nargs="+", default=None, help="print tables of saved results")
+    args = ap.parse_args()
+    if args.report:
+        report([json.loads(p.read_text()) for p in args.report])
+        return
+    work = args.work or Path(tempfile.mkdtemp(prefix="bench_pipeline_"))
+    work.mkdir(parents=True, exist_ok=True)
+    res = {"started": time.strftime("%Y-%m-%d %H:%M:%S"), "machine": machine(), "runs": [], "floor": None}
+    print(f"work folder {work}; {res['machine']}", flush=True)
+    demo = ensure_demo(work, max(args.scans + [args.floor_scans + 1]), args.seed)
+
+    def save():
+        if args.json:
+            args.json.write_text(json.dumps(res, indent=1))
+
+    if args.floor_scans > 0:
+        man = subset_manifest(demo, args.floor_scans + 1)
+        res["floor"] = run_floor(man, work, args.floor_scans)
+        fw, fc = floor_sums(res["floor"])["floor"]
+        print(f"floor: {fw:.2f} s wall, {fc:.2f} s CPU per scan ({uptime()})", flush=True)
+        save()
+    for n in args.scans:
+        man = subset_manifest(demo, n)
+        for w in args.workers:
+            cache = work / f"cache-{n}-w{w}"
+            r = run_cli(man, cache, n, w, work / f"log-{n}-w{w}.txt")
+            res["runs"].append(r)
+            print(
+                f"{n} scans, {w} worker(s): {r['wall_s']:.1f} s, {60 * n / r['wall_s']:.2f} scans/min, "
+                f"rc {r['rc']}; {r['uptime_after']}",
+                flush=True,
+            )
+            save()  # before the (slow, ~12 GB at 128 scans) cache removal
+            if not args.keep_cache:
+                shutil.rmtree(cache, ignore_errors=True)
+    report([res])
+
+
+if __name__ == "__main__":
+    main()
