@@ -43,7 +43,9 @@ class Stage1Batch:
         points: (B, N, 3) posed occupancy points.
         labels: (B, N) float, 1 inside, 0 outside.
         flame: batched FLAME parameters of the scans.
-        seed: seed of this step's loss-side randomness (bone-point jitter).
+        seed: seed of this step's loss-side randomness (bone-point jitter) when ``item_seeds`` is empty.
+        item_seeds: one seed per scan (bone-point jitter drawn per scan, so a batch split over
+            data-parallel ranks draws what the whole batch draws), or ().
         nn_face: (B, N) long face of the fitted FLAME surface nearest each point, or None.
         nn_bary: (B, N, 3) barycentrics of that nearest point, or None.
         nn_dist: (B, N) its distance (training-frame units), or None.
@@ -54,6 +56,7 @@ class Stage1Batch:
     labels: Tensor
     flame: FlameParams
     seed: int = 0
+    item_seeds: tuple[int, ...] = ()
     nn_face: Tensor | None = None
     nn_bary: Tensor | None = None
     nn_dist: Tensor | None = None
@@ -66,6 +69,7 @@ class Stage1Batch:
             labels=opt(self.labels, dtype),
             flame=params_to(self.flame, device, dtype),
             seed=self.seed,
+            item_seeds=self.item_seeds,
             nn_face=opt(self.nn_face),
             nn_bary=opt(self.nn_bary, dtype),
             nn_dist=opt(self.nn_dist, dtype),

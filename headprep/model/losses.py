@@ -13,7 +13,9 @@ code (its §2.13 quirks):
   G without D; joint-weight targets are one-hot of the joint's own bone at each joint and of
   the parent at each bone midpoint (no two targets at one position);
 - occupancy BCE is averaged over points with at least one converged candidate (a point
-  without a root is outside; inside points without one carry no gradient).
+  without a root is outside; inside points without one carry no gradient);
+- the masked means (occupancy, FLAME) are per scan, then averaged over the scans, so the
+  loss of a batch split over data-parallel ranks averages to the loss of the whole batch.
 """
 
 import torch
@@ -60,26 +62,30 @@ def flame_targets_bary(model: GANHead, face: Tensor, bary: Tensor) -> tuple[Tens
 def flame_basis_loss(
     pred: tuple[Tensor, Tensor, Tensor], target: tuple[Tensor, Tensor, Tensor], mask: Tensor, cfg: TrainConfig
 ) -> Tensor:
-    """sum over masked points of a_w|w - w*|^2 + a_p|P - P*|^2 + a_e|E - E*|^2, over their count."""
+    """a_w|w - w*|^2 + a_p|P - P*|^2 + a_e|E - E*|^2 averaged over each scan's masked points,
+    then over the scans (a mean of per-scan means: data-parallel ranks average to the same value)."""
     m = mask.to(pred[0].dtype)
-    n = m.sum().clamp_min(1.0)
+    n = m.sum(-1).clamp_min(1.0)  # (B,)
     terms = [(p - t).square().flatten(2).sum(-1) for p, t in zip(pred, target)]  # each (B, N)
     weights = (cfg.flame_weight_w, cfg.flame_weight_pose, cfg.flame_weight_expr)
-    return sum(a * (t * m).sum() for a, t in zip(weights, terms)) / n
+    return (sum(a * (t * m).sum(-1) for a, t in zip(weights, terms)) / n).mean()
 
 
-def bone_points(joints: Tensor, parents: Tensor, n: int, jitter: float, gen: torch.Generator) -> Tensor:
+def bone_points(
+    joints: Tensor, parents: Tensor, n: int, jitter: float, gen: torch.Generator | list[torch.Generator]
+) -> Tensor:
     """Points along every bone (parent -> child): (B, J, 3) -> (B, (J-1) n, 3).
 
-    Positions ``t = linspace(0, 1, n) + N(0, jitter)`` clamped to [0, 1] along each bone.
+    Positions ``t = linspace(0, 1, n) + N(0, jitter)`` clamped to [0, 1] along each bone;
+    ``gen`` is one generator for the batch or one per scan.
     """
     B, J = joints.shape[:2]
     t = torch.linspace(0, 1, n, dtype=joints.dtype)[None, None].expand(B, J - 1, n)
-    t = (
-        (t + jitter * torch.randn(B, J - 1, n, generator=gen, dtype=joints.dtype))
-        .clamp(0, 1)
-        .to(joints.device)
-    )
+    if isinstance(gen, torch.Generator):
+        noise = torch.randn(B, J - 1, n, generator=gen, dtype=joints.dtype)
+    else:
+        noise = torch.stack([torch.randn(J - 1, n, generator=g, dtype=joints.dtype) for g in gen])
+    t = (t + jitter * noise).clamp(0, 1).to(joints.device)
     child = joints[:, 1:]  # (B, J-1, 3)
     parent = joints[:, parents[1:]]
     pts = parent[:, :, None] + t[..., None] * (child - parent)[:, :, None]
@@ -112,7 +118,7 @@ def stage1_loss_dict(
     # 1. occupancy BCE in posed space over points with a root
     bce = F.binary_cross_entropy_with_logits(logits, batch.labels, reduction="none")
     vf = valid.to(bce.dtype)
-    l_occ = (bce * vf).sum() / vf.sum().clamp_min(1.0)
+    l_occ = ((bce * vf).sum(-1) / vf.sum(-1).clamp_min(1.0)).mean()  # per-scan means, then their mean
     # 2. FLAME skinning / blend-basis loss (trains C; its inputs are detached)
     x_c = out[OutputKey.CANONICAL].detach()
     if precomputed_targets:
@@ -140,7 +146,10 @@ def stage1_loss_dict(
     terms = {"occ": l_occ, "flame": l_flame, "disp": l_disp, "reg": l_reg}
     # 5. first-epoch bone losses on the shape-neutral skeleton
     if pretrain:
-        gen = torch.Generator().manual_seed(int(batch.seed))
+        if batch.item_seeds:
+            gen = [torch.Generator().manual_seed(int(s)) for s in batch.item_seeds]
+        else:
+            gen = torch.Generator().manual_seed(int(batch.seed))
         parents = f6.layer.parents
         joints0 = neutral["joints"]  # canonical: zero translation
         pts = bone_points(joints0, parents, cfg.bone_points, cfg.bone_jitter, gen)

@@ -251,7 +251,8 @@ def _draw(rng: np.random.Generator, pool: np.ndarray, n: int) -> np.ndarray:
 def collate(items: list[dict]) -> Stage1Batch:
     """Stack dataset items into a :class:`Stage1Batch` (FLAME parameters float64 on CPU).
 
-    The batch seed (loss-side randomness) is the first item's seed.
+    The batch seed is the first item's seed; ``item_seeds`` keeps every item's (per-scan
+    loss-side randomness).
     """
     stack = lambda k: torch.stack([it[k] for it in items])  # noqa: E731
     flame = FlameParams(**{k: stack(f"flame.{k}") for k in FLAME_SIZES})
@@ -262,6 +263,7 @@ def collate(items: list[dict]) -> Stage1Batch:
         labels=stack("labels"),
         flame=flame,
         seed=int(items[0]["seed"]),
+        item_seeds=tuple(int(it["seed"]) for it in items),
         nn_face=stack("nn_face") if has_nn else None,
         nn_bary=stack("nn_bary") if has_nn else None,
         nn_dist=stack("nn_dist") if has_nn else None,
@@ -273,7 +275,9 @@ class StepSampler(Sampler):
 
     The global stream is epoch after epoch, each a permutation (seeded by ``(seed, epoch)``)
     of every scan repeated ``passes_per_epoch`` times; step s takes the global batch
-    ``[s G, (s + 1) G)`` (G = batch_size x world_size) and this rank its slice of it.
+    ``[s G, (s + 1) G)`` (G = batch_size x world_size) and this rank its slice of it. Item
+    seeds depend on the position in the global batch, so N processes with batch b draw
+    exactly the items of one process with batch N b.
 
     Args:
         n_scans: scans in the dataset.
@@ -320,9 +324,10 @@ class StepSampler(Sampler):
 
     def batch(self, step: int) -> list[tuple[int, int]]:
         """Item keys of this rank at ``step``."""
-        first = step * self.batch_size * self.world + self.rank * self.batch_size
+        slot = self.rank * self.batch_size  # position in the global batch: the same for any world size
+        first = step * self.batch_size * self.world + slot
         return [
-            (self._item(first + j), step_seed(self.seed, step, self.rank, j)) for j in range(self.batch_size)
+            (self._item(first + j), step_seed(self.seed, step, 0, slot + j)) for j in range(self.batch_size)
         ]
 
     def __iter__(self) -> Iterator[list[tuple[int, int]]]:
