@@ -387,6 +387,12 @@ class PyrenderBackend:
         pose[:3, 3] = (pose[:3, 3] - self.shift) * self.scale
         self.scene.set_pose(self.cam_node, pose)
         color, depth = r.render(self.scene, flags=self._flags)
+        # pyrender keys its shader-program cache on the GL context object, which OSMesa hands
+        # out anew on every call: without this every view compiles and keeps another program
+        # (~12 MiB per scan). Clearing costs nothing since the cache never hits here.
+        programs = getattr(getattr(r, "_renderer", None), "_program_cache", None)
+        if programs is not None:
+            programs.clear()
         # pyrender hands back negative-stride, read-only arrays: copy them contiguous.
         color = np.ascontiguousarray(color[..., :3])
         depth = np.ascontiguousarray(depth, dtype=np.float64) / self.scale
