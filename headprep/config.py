@@ -89,19 +89,28 @@ def parse_override(text: str) -> tuple[list[str], object]:
     return key.strip().replace("-", "_").split("."), value
 
 
-def load_config(
-    path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()
-) -> PipelineConfig:
-    """Read a TOML preset (or the defaults) and apply ``--set`` overrides."""
+def load_toml_config(
+    model_cls,
+    path: str | Path | None = None,
+    overrides: list[str] | tuple[str, ...] = (),
+    *,
+    what: str = "config",
+    hint: str = "pass one of pipelines/*.toml",
+):
+    """Read a TOML file (or the defaults) into ``model_cls`` and apply ``--set`` overrides.
+
+    Unknown keys are E401 listing the valid ones; bad values and unreadable files are E402.
+    Shared by the pipeline config and the training configs (``headprep.train.run_config``).
+    """
     data: dict = {}
     if path is not None:
         path = Path(path)
         if not path.is_file():
-            raise ConfigError("E402", f"config file {path} not found", "pass one of pipelines/*.toml")
+            raise ConfigError("E402", f"{what} file {path} not found", hint)
         try:
             data = tomllib.loads(path.read_text())
         except tomllib.TOMLDecodeError as exc:
-            raise ConfigError("E402", f"config file {path}: {exc}", "fix the TOML syntax") from exc
+            raise ConfigError("E402", f"{what} file {path}: {exc}", "fix the TOML syntax") from exc
     for text in overrides:
         keys, value = parse_override(text)
         node = data
@@ -111,18 +120,25 @@ def load_config(
                 raise ConfigError("E402", f"--set {text!r}: {k} is not a section", "")
         node[keys[-1]] = value
     try:
-        return PipelineConfig.model_validate(data)
+        return model_cls.model_validate(data)
     except ValidationError as exc:
         unknown = [".".join(str(p) for p in e["loc"]) for e in exc.errors() if e["type"] == "extra_forbidden"]
         if unknown:
-            valid = ", ".join(_valid_keys(PipelineConfig))
+            valid = ", ".join(_valid_keys(model_cls))
             raise ConfigError(
                 "E401",
-                f"unknown config key(s): {', '.join(unknown)} (in {path or '--set'})",
+                f"unknown {what} key(s): {', '.join(unknown)} (in {path or '--set'})",
                 f"valid keys: {valid}",
             ) from exc
         msgs = "; ".join(f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in exc.errors())
-        raise ConfigError("E402", f"bad config value(s): {msgs}", "see 'headprep config show'") from exc
+        raise ConfigError("E402", f"bad {what} value(s): {msgs}", "see 'headprep config show'") from exc
+
+
+def load_config(
+    path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()
+) -> PipelineConfig:
+    """Read a pipeline preset (or the defaults) and apply ``--set`` overrides."""
+    return load_toml_config(PipelineConfig, path, overrides)
 
 
 def describe(cfg: StageConfig, prefix: str = "") -> list[tuple[str, object, str]]:

@@ -7,14 +7,12 @@ string fallback, as the pipeline config). Unknown keys are E401, bad values E402
 """
 
 import json
-import tomllib
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, ValidationError
+from pydantic import Field
 
-from headprep.config import FlameConfig, parse_override
-from headprep.errors import ConfigError
+from headprep.config import FlameConfig, load_toml_config
 from headprep.model.config import ModelConfig, TrainConfig
 from headprep.stages.base import StageConfig
 from headprep.train.stage2_config import Stage2Config
@@ -84,42 +82,14 @@ class Stage1RunConfig(StageConfig):
 def load_train_config(
     path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()
 ) -> Stage1RunConfig:
-    """Read a training TOML (or the defaults) and apply ``--set`` overrides."""
-    data: dict = {}
-    if path is not None:
-        path = Path(path)
-        if not path.is_file():
-            raise ConfigError(
-                "E402",
-                f"training config {path} not found",
-                "pass pipelines/train_tiny.toml or pipelines/train_reference.toml",
-            )
-        try:
-            data = tomllib.loads(path.read_text())
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError("E402", f"training config {path}: {exc}", "fix the TOML syntax") from exc
-    for text in overrides:
-        keys, value = parse_override(text)
-        node = data
-        for k in keys[:-1]:
-            node = node.setdefault(k, {})
-            if not isinstance(node, dict):
-                raise ConfigError("E402", f"--set {text!r}: {k} is not a section", "")
-        node[keys[-1]] = value
-    try:
-        return Stage1RunConfig.model_validate(data)
-    except ValidationError as exc:
-        unknown = [".".join(map(str, e["loc"])) for e in exc.errors() if e["type"] == "extra_forbidden"]
-        if unknown:
-            raise ConfigError(
-                "E401",
-                f"unknown training config key(s): {', '.join(unknown)} (in {path or '--set'})",
-                "see pipelines/train_reference.toml for every key",
-            ) from exc
-        msgs = "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors())
-        raise ConfigError(
-            "E402", f"bad training config value(s): {msgs}", "see pipelines/train_reference.toml"
-        ) from exc
+    """Read a training TOML (or the defaults) and apply ``--set`` overrides (E401 / E402)."""
+    return load_toml_config(
+        Stage1RunConfig,
+        path,
+        overrides,
+        what="training config",
+        hint="pass pipelines/train_tiny.toml or pipelines/train_reference.toml",
+    )
 
 
 def _toml_value(v) -> str:
