@@ -99,7 +99,7 @@ def flame_params_169(params: dict[str, np.ndarray]) -> np.ndarray:
 
 
 def _flame6_vertices(flame, pose: np.ndarray, betas: np.ndarray, transl: np.ndarray, T_f2t: np.ndarray):
-    t = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float64).reshape(1, -1))  # noqa: E731
+    t = lambda a: torch.as_tensor(np.array(a, dtype=np.float64).reshape(1, -1))  # noqa: E731
     p = FlameParams(
         t(betas[:100]),
         t(betas[100:150]),
