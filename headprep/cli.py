@@ -174,22 +174,6 @@ def status_cli(config: ConfigOpt = None, manifest: ManifestOpt = Path("manifest.
 # fmt: on
 
 
-def _not_built(name: str, doc: str):
-    def command() -> None:
-        _fail(
-            HeadprepError(
-                "E901",
-                f"'headprep {name}' is not built yet in this version",
-                "see README.md, 'Status' for what exists",
-            ),
-            2,
-        )
-
-    command.__doc__ = doc + " [not built yet]"
-    command.__name__ = name.replace("-", "_") + "_cli"
-    return command
-
-
 # fmt: off
 @app.command("train")
 def train_cli(config: ConfigOpt = None,

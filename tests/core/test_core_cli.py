@@ -45,20 +45,6 @@ def test_stage_commands_take_the_common_options(stage):
         assert opt in res.output
 
 
-def test_unbuilt_commands_exit_2_with_code():
-    # every command is built; the placeholder for future ones still answers E901 / exit 2
-    import typer
-
-    from headprep.cli import _not_built
-
-    later = typer.Typer()
-    later.command("later")(_not_built("later", "A future command."))
-    later.command("other")(lambda: None)
-    res = RUNNER.invoke(later, ["later"])
-    assert res.exit_code == 2
-    assert "[E901]" in res.output
-
-
 @pytest.mark.parametrize("cmd", ["generate", "animate", "fit-scan"])
 def test_inference_commands_need_a_checkpoint(cmd):
     res = RUNNER.invoke(app, [cmd])
