@@ -132,7 +132,7 @@ class FlameParams:
 
     @classmethod
     def from_numpy(cls, d: dict, dtype=torch.float64) -> FlameParams:
-        return cls(**{f.name: torch.as_tensor(np.asarray(d[f.name]), dtype=dtype) for f in fields(cls)})
+        return cls(**{f.name: torch.as_tensor(np.array(d[f.name]), dtype=dtype) for f in fields(cls)})
 
 
 class FlameLayer(torch.nn.Module):
