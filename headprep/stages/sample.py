@@ -57,6 +57,7 @@ from headprep.geometry.ortho_render import render_yaw_views, yaw_rotation
 from headprep.geometry.winding import inside_labels, winding_numbers
 from headprep.scan import Scan
 from headprep.stages.base import StageConfig, StageSpec
+from headprep.stages.fit_check import fitted_vertices
 from headprep.stages.sample_qa import qa_sample_image
 
 LOG = logging.getLogger("headprep")
@@ -276,20 +277,7 @@ def run(
 ) -> Output:
     """Sample one scan (see the module docstring)."""
     fit = inputs["fit-flame"]
-    if flame is None:
-        raise StageError(
-            "E661",
-            f"scan {scan.scan_id!r}: the sample stage needs the FLAME model",
-            "the runner passes it (SPEC.needs_flame); check flame.source in the config",
-        )
-    fit_vertices = np.asarray(fit.vertices, dtype=np.float64)
-    if fit_vertices.shape != (flame.n_vertices, 3):
-        raise StageError(
-            "E662",
-            f"scan {scan.scan_id!r}: fit-flame vertices {fit_vertices.shape} do not match "
-            f"FLAME model {flame.name!r} ({flame.n_vertices} vertices)",
-            "re-run 'headprep fit-flame' with the same flame settings",
-        )
+    fit_vertices = fitted_vertices(fit, flame, scan.scan_id, "the sample stage", "E661", "E662")
     # 1. frames: scan -> FLAME (fit) -> training
     T_f2t = flame_to_train(flame.v_template)
     T_s2t = T_f2t @ np.asarray(fit.T_scan_to_flame, dtype=np.float64)

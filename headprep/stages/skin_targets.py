@@ -29,6 +29,7 @@ from headprep.geometry.closest import ClosestPointQuery
 from headprep.geometry.frames import TRAIN_SCALE, apply
 from headprep.scan import Scan
 from headprep.stages.base import StageConfig, StageSpec
+from headprep.stages.fit_check import fitted_vertices
 
 LOG = logging.getLogger("headprep")
 STAGE_VERSION = 1
@@ -215,20 +216,7 @@ def run(
 ) -> Output:
     """Nearest points on the posed fitted FLAME mesh (training frame) of all sample points."""
     sample, fit = inputs["sample"], inputs["fit-flame"]
-    if flame is None:
-        raise StageError(
-            "E671",
-            f"scan {scan.scan_id!r}: skin-targets needs the FLAME model",
-            "the runner passes it (SPEC.needs_flame); check flame.source in the config",
-        )
-    fit_vertices = np.asarray(fit.vertices, dtype=np.float64)
-    if fit_vertices.shape != (flame.n_vertices, 3):
-        raise StageError(
-            "E671",
-            f"scan {scan.scan_id!r}: fit-flame vertices {fit_vertices.shape} do not match "
-            f"FLAME model {flame.name!r} ({flame.n_vertices} vertices)",
-            "re-run 'headprep fit-flame' with the same flame settings",
-        )
+    fit_vertices = fitted_vertices(fit, flame, scan.scan_id, "skin-targets", "E671", "E671")
     V = apply(np.asarray(sample.T_flame_to_train, dtype=np.float64), fit_vertices)
     query = ClosestPointQuery(V, flame.faces)
     n_occ = len(sample.occ_points)
