@@ -1,7 +1,7 @@
 """Fixtures for the scale-out / robustness tests: a small demo set and its reference cache."""
 
 import pytest
-from robust_helpers import STAGES_UNTIL, run_cli
+from robust_helpers import run_args, run_cli
 
 
 @pytest.fixture(scope="session")
@@ -18,16 +18,6 @@ def demo2(tmp_path_factory):
 def reference_cache(demo2, tmp_path_factory):
     """An uninterrupted single-process run of every stage on demo2."""
     cache = tmp_path_factory.mktemp("refcache")
-    res = run_cli(
-        "run",
-        "--manifest",
-        str(demo2 / "manifest.csv"),
-        "--cache",
-        str(cache),
-        "--config",
-        "pipelines/demo.toml",
-        "--until",
-        STAGES_UNTIL,
-    )
+    res = run_cli(*run_args(demo2, cache))
     assert res.returncode == 0, res.stdout + res.stderr
     return cache

@@ -8,6 +8,22 @@ from pathlib import Path
 STAGES_UNTIL = "skin-targets"
 
 
+def run_args(demo_dir: Path, cache: Path, *extra: str) -> list[str]:
+    """``headprep run`` on a demo folder's manifest, demo preset, every stage."""
+    return [
+        "run",
+        "--manifest",
+        str(demo_dir / "manifest.csv"),
+        "--cache",
+        str(cache),
+        "--config",
+        "pipelines/demo.toml",
+        "--until",
+        STAGES_UNTIL,
+        *extra,
+    ]
+
+
 def headprep_cmd(*args: str) -> list[str]:
     return [sys.executable, "-m", "headprep", *args]
 

@@ -8,24 +8,9 @@ import subprocess
 import time
 
 import pytest
-from robust_helpers import STAGES_UNTIL, cache_files, headprep_cmd, run_cli
+from robust_helpers import cache_files, headprep_cmd, run_args, run_cli
 
 pytestmark = pytest.mark.slow
-
-
-def _run_args(demo2, cache, *extra):
-    return [
-        "run",
-        "--manifest",
-        str(demo2 / "manifest.csv"),
-        "--cache",
-        str(cache),
-        "--config",
-        "pipelines/demo.toml",
-        "--until",
-        STAGES_UNTIL,
-        *extra,
-    ]
 
 
 def test_reference_run_is_complete_and_rerun_is_all_cached(demo2, reference_cache):
@@ -36,7 +21,7 @@ def test_reference_run_is_complete_and_rerun_is_all_cached(demo2, reference_cach
                 stage,
                 sid,
             )
-    res = run_cli(*_run_args(demo2, reference_cache))
+    res = run_cli(*run_args(demo2, reference_cache))
     assert res.returncode == 0
     assert "computed 0" in res.stdout and "nothing changed" in res.stdout
 
@@ -50,7 +35,7 @@ def test_sigkill_at_random_points_then_rerun_equals_uninterrupted(demo2, referen
     kills = 0
     for _ in range(10):
         proc = subprocess.Popen(
-            headprep_cmd(*_run_args(demo2, cache)),
+            headprep_cmd(*run_args(demo2, cache)),
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
             env=env,
@@ -62,7 +47,7 @@ def test_sigkill_at_random_points_then_rerun_equals_uninterrupted(demo2, referen
             kills += 1
         proc.wait()
     assert kills >= 8  # most attempts must really interrupt the run
-    res = run_cli(*_run_args(demo2, cache))
+    res = run_cli(*run_args(demo2, cache))
     assert res.returncode == 0, res.stderr
     assert cache_files(cache) == cache_files(reference_cache)
 
@@ -72,7 +57,7 @@ def test_two_concurrent_runs_on_one_cache_both_finish_and_agree(demo2, reference
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYOPENGL_PLATFORM": "osmesa"}
     procs = [
         subprocess.Popen(
-            headprep_cmd(*_run_args(demo2, cache)),
+            headprep_cmd(*run_args(demo2, cache)),
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,
@@ -87,7 +72,7 @@ def test_two_concurrent_runs_on_one_cache_both_finish_and_agree(demo2, reference
 
 def test_workers_1_and_2_give_byte_identical_artifacts(demo2, reference_cache, tmp_path):
     cache = tmp_path / "cache"
-    res = run_cli(*_run_args(demo2, cache, "--workers", "2"))
+    res = run_cli(*run_args(demo2, cache, "--workers", "2"))
     assert res.returncode == 0, res.stderr
     assert cache_files(cache) == cache_files(reference_cache)
 
