@@ -279,17 +279,17 @@ def install(probe: Probe) -> None:
     sample.render_yaw_views = P("prim", "sample ortho views (embree)", sample.render_yaw_views)
 
     # ---- runner steps
-    orig_exec = runner.execute_task
+    orig_exec = runner._execute_stage
     timed_exec = P("part", "execute_task (whole task)", orig_exec)
 
-    def execute_task(task):
-        probe.stage = task.stage
+    def execute_stage(stage, *args):
+        probe.stage = stage
         try:
-            return timed_exec(task)
+            return timed_exec(stage, *args)
         finally:
             probe.stage = "-"
 
-    runner.execute_task = execute_task
+    runner._execute_stage = execute_stage
     runner.stage_keys = P("part", "keys (scan hash, config)", runner.stage_keys)
     runner._load_row = P("part", "load scan (OBJ + texture)", runner._load_row)
     runner._flame = P("part", "get FLAME model (memoised)", runner._flame)

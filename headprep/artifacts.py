@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import io
 import json
 import zipfile
 from pathlib import Path
@@ -19,15 +18,16 @@ def save_npz(path: str | Path, arrays: dict[str, np.ndarray], compress: bool = F
     mode = zipfile.ZIP_DEFLATED if compress else zipfile.ZIP_STORED
     with zipfile.ZipFile(path, "w", compression=mode) as zf:
         for key in sorted(arrays):
-            buf = io.BytesIO()
             arr = np.asarray(arrays[key])
             if not arr.flags.c_contiguous:
                 arr = np.ascontiguousarray(arr)  # (never on 0-d arrays: it would make them 1-d)
-            np.lib.format.write_array(buf, arr, allow_pickle=False)
             info = zipfile.ZipInfo(f"{key}.npy", date_time=_EPOCH)
             info.compress_type = mode
             info.external_attr = 0o644 << 16
-            zf.writestr(info, buf.getvalue())
+            # streamed into the member (no in-memory copy of the array); zip64 always, so the
+            # header does not depend on the size
+            with zf.open(info, "w", force_zip64=True) as fh:
+                np.lib.format.write_array(fh, arr, allow_pickle=False)
 
 
 def load_npz(path: str | Path) -> dict[str, np.ndarray]:

@@ -8,7 +8,8 @@
   remote tasks; with no address a local Ray instance is started. Results land in the same
   cache (the cache folder must be visible to every Ray worker).
 
-Every executor yields results in task order, so summaries do not depend on the executor.
+Every executor yields results in task order, so summaries do not depend on the executor;
+a task whose worker died yields :class:`Died`, one dropped by ``cancel`` yields None.
 """
 
 from __future__ import annotations
@@ -16,7 +17,8 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 from collections.abc import Callable, Iterable, Iterator
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import CancelledError, ProcessPoolExecutor
+from dataclasses import dataclass
 
 from headprep.errors import HeadprepError
 
@@ -34,12 +36,30 @@ def pin_threads(n: int = 1) -> None:
         pass
 
 
+@dataclass(frozen=True)
+class Died:
+    """What ``map`` yields for a task whose process died (killed, segfault, out of memory)."""
+
+    message: str
+
+
 class InProcess:
+    """``map`` yields ``fn(task)`` per task, in task order, a :class:`Died` for a task whose
+    worker died, or None for a task dropped by :meth:`cancel` before it started."""
+
     name = "local"
 
+    def __init__(self) -> None:
+        self._cancelled = False
+
     def map(self, fn: Callable, tasks: Iterable) -> Iterator:
+        self._cancelled = False
         for t in tasks:
-            yield fn(t)
+            yield None if self._cancelled else fn(t)
+
+    def cancel(self) -> None:
+        """Drop the tasks of the current ``map`` that have not started (running ones finish)."""
+        self._cancelled = True
 
     def close(self) -> None:
         pass
@@ -53,20 +73,30 @@ class InProcess:
 
 class LocalPool(InProcess):
     def __init__(self, workers: int) -> None:
+        super().__init__()
         self.workers = workers
         ctx = mp.get_context("spawn")
         self.pool = ProcessPoolExecutor(
             max_workers=workers, mp_context=ctx, initializer=pin_threads, initargs=(1,)
         )
+        self._futures: list = []
 
     def map(self, fn: Callable, tasks: Iterable) -> Iterator:
-        tasks = list(tasks)
-        futures = [self.pool.submit(fn, t) for t in tasks]
-        for t, f in zip(tasks, futures):
+        self._futures = [self.pool.submit(fn, t) for t in tasks]
+        for f in self._futures:
+            if f.cancelled():
+                yield None
+                continue
             try:
                 yield f.result()
+            except CancelledError:
+                yield None
             except Exception as exc:  # a worker died (killed, segfault): report per task
-                yield _died(t, f"worker process died: {type(exc).__name__}: {exc}")
+                yield Died(f"worker process died: {type(exc).__name__}: {exc}")
+
+    def cancel(self) -> None:
+        for f in self._futures:
+            f.cancel()  # only tasks that have not started
 
     def close(self) -> None:
         self.pool.shutdown(wait=True, cancel_futures=True)
@@ -76,6 +106,7 @@ class RayExecutor(InProcess):
     name = "ray"
 
     def __init__(self, address: str | None = None, workers: int | None = None) -> None:
+        super().__init__()
         try:
             import ray
         except ImportError as exc:
@@ -94,29 +125,24 @@ class RayExecutor(InProcess):
         self._remote = {}
 
     def map(self, fn: Callable, tasks: Iterable) -> Iterator:
+        """Yields in task order; after :meth:`cancel`, results not yet fetched are dropped
+        (Ray tasks already scheduled may still run to the end and fill the cache)."""
+        self._cancelled = False
         if fn not in self._remote:
             self._remote[fn] = self.ray.remote(num_cpus=1)(_ray_call)
-        tasks = list(tasks)
         refs = [self._remote[fn].remote(fn, t) for t in tasks]
-        for t, ref in zip(tasks, refs):
+        for ref in refs:
+            if self._cancelled:
+                self.ray.cancel(ref)
+                yield None
+                continue
             try:
                 yield self.ray.get(ref)
             except Exception as exc:
-                yield _died(t, f"Ray task died: {type(exc).__name__}: {exc}")
+                yield Died(f"Ray task died: {type(exc).__name__}: {exc}")
 
     def close(self) -> None:
         pass
-
-
-def _died(task, message: str):
-    from headprep.runner import TaskResult
-
-    err = {
-        "code": "E698",
-        "message": f"scan {task.row.scan_id!r}, stage {task.stage}: {message}",
-        "hint": "rerun; the cache keeps what finished (try fewer --workers if memory ran out)",
-    }
-    return TaskResult(task.stage, task.row.scan_id, "failed", error=err)
 
 
 def _ray_call(fn, task):

@@ -70,7 +70,8 @@ def contact_sheet(
 def write_png(path, image: np.ndarray) -> None:
     from PIL import Image
 
-    Image.fromarray(np.ascontiguousarray(image, dtype=np.uint8)).save(path, format="PNG")
+    # fast zlib level: QA images are looked at, not archived (level 1 is ~4x faster than 6)
+    Image.fromarray(np.ascontiguousarray(image, dtype=np.uint8)).save(path, format="PNG", compress_level=1)
 
 
 def read_png(path) -> np.ndarray:

@@ -15,7 +15,7 @@ def print_summary(console: Console, summaries) -> None:
             console.print(f"Skipping {s.stage!r} for {s.cached} scans: nothing changed")
         console.print(
             f"{s.stage}: computed {s.computed}, cached {s.cached}, failed {len(s.failed)}, "
-            f"blocked {len(s.blocked)} ({s.wall_s:.1f} s)"
+            f"blocked {len(s.blocked)} ({s.wall_s:.1f} s over all scans)"
         )
         for f in s.failed:
             console.print(f"  [red]{f['scan_id']}: [{f.get('code')}] {f.get('message')}[/red]")
@@ -23,6 +23,10 @@ def print_summary(console: Console, summaries) -> None:
                 console.print(f"    hint: {f['hint']}")
         if s.blocked:
             console.print(f"  blocked by upstream failures: {', '.join(s.blocked)}")
+        if s.not_run:
+            console.print(
+                f"  not run (stopped after a failure; --keep-going runs them): {', '.join(s.not_run)}"
+            )
         for sid, ws in s.warnings.items():
             for w in ws:
                 console.print(f"  [yellow]{sid}: {w}[/yellow]")

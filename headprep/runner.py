@@ -22,6 +22,7 @@ from headprep.artifacts import write_json
 from headprep.cache import Cache, stage_key
 from headprep.config import PipelineConfig
 from headprep.errors import CacheError, HeadprepError
+from headprep.executors import Died
 from headprep.manifest import Manifest, ScanRow, resolve_inside
 from headprep.scan import load_scan, scan_content_hash
 from headprep.stages import STAGE_ORDER, get_spec
@@ -59,12 +60,13 @@ class StageSummary:
     cached: int = 0
     failed: list[dict] = field(default_factory=list)
     blocked: list[str] = field(default_factory=list)
+    not_run: list[str] = field(default_factory=list)  # cancelled after a failure (no --keep-going)
     warnings: dict[str, list[str]] = field(default_factory=dict)
-    wall_s: float = 0.0
+    wall_s: float = 0.0  # seconds spent in this stage, summed over its scans (workers run in parallel)
 
     @property
     def ok(self) -> bool:
-        return not self.failed and not self.blocked
+        return not self.failed and not self.blocked and not self.not_run
 
 
 # ---------------------------------------------------------------------------- keys
@@ -131,20 +133,76 @@ def scan_seed(base: int, scan_id: str, stage: str) -> np.random.Generator:
 # ---------------------------------------------------------------------------- execution
 
 
+@dataclass(frozen=True)
+class ChainTask:
+    """Several stages, in order, on one scan (the unit :func:`run_pipeline` schedules)."""
+
+    stages: tuple[str, ...]
+    row: ScanRow
+    config_json: str
+    cache_root: str
+    dataset_root: str
+    force: bool = False
+
+
 def execute_task(task: Task) -> TaskResult:
     """Run one stage on one scan (or find it cached). Never raises for per-scan errors."""
-    t0 = time.perf_counter()
+    chain = ChainTask(
+        (task.stage,), task.row, task.config_json, task.cache_root, task.dataset_root, task.force
+    )
+    return execute_chain(chain)[0]
+
+
+def execute_chain(task: ChainTask) -> list[TaskResult]:
+    """Run ``task.stages`` in order on one scan; stop at the first failure.
+
+    The scan is parsed once for the whole chain (and only if some stage has to compute);
+    every stage still reads its upstream outputs from the cache, exactly as a stage run on
+    its own does, so a chain writes the same bytes as stage-by-stage runs. Returns one
+    result per stage attempted (the stages after a failure are not attempted). Never
+    raises for per-scan errors.
+    """
     cfg = PipelineConfig.model_validate_json(task.config_json)
     cache = Cache(task.cache_root)
     root = Path(task.dataset_root)
-    sid = task.row.scan_id
+    loaded: list = []  # the parsed scan, once loaded (read-only arrays: stages share it)
+
+    def scan_once():
+        if not loaded:
+            loaded.append(_freeze(_load_row(task.row, root)))
+        return loaded[0]
+
+    results = []
+    for stage in task.stages:
+        res = _execute_stage(stage, task.row, cfg, cache, root, task.force, scan_once)
+        results.append(res)
+        if res.status == "failed":
+            break
+    return results
+
+
+def _freeze(scan):
+    """Make the scan's arrays read-only: a stage that wrote into them would change the input
+    of the next stage of its chain (it gets a clear ValueError instead)."""
+    for name in ("vertices", "faces", "uv", "texture", "vertex_colors"):
+        arr = getattr(scan, name)
+        if isinstance(arr, np.ndarray):
+            arr.setflags(write=False)
+    return scan
+
+
+def _execute_stage(
+    stage: str, row: ScanRow, cfg: PipelineConfig, cache: Cache, root: Path, force: bool, scan_once
+):
+    t0 = time.perf_counter()
+    sid = row.scan_id
     key = ""
     try:
-        keys = stage_keys(task.stage, task.row, cfg, root)
-        key = keys[task.stage]
-        if not task.force and cache.lookup(task.stage, sid, key) is not None:
-            return TaskResult(task.stage, sid, "cached", key, time.perf_counter() - t0)
-        spec = get_spec(task.stage)
+        keys = stage_keys(stage, row, cfg, root)
+        key = keys[stage]
+        if not force and cache.lookup(stage, sid, key) is not None:
+            return TaskResult(stage, sid, "cached", key, time.perf_counter() - t0)
+        spec = get_spec(stage)
         inputs = {}
         for up in spec.upstream:
             entry = cache.lookup(up, sid, keys[up])
@@ -152,44 +210,42 @@ def execute_task(task: Task) -> TaskResult:
                 raise CacheError(
                     "E201",
                     f"no {up!r} output for scan {sid!r} (key {keys[up][:16]})",
-                    f"run 'headprep {up}' or 'headprep run --until {task.stage}'",
+                    f"run 'headprep {up}' or 'headprep run --until {stage}'",
                 )
             inputs[up] = get_spec(up).output_cls.load(entry.path)
-        scan = _load_row(task.row, root)
+        scan = scan_once()
         flame = _flame(cfg.flame.model_dump_json()) if spec.needs_flame else None
         section = getattr(cfg, spec.config_key)
-        out = spec.run(section, inputs, scan, rng=scan_seed(cfg.run.seed, sid, task.stage), flame=flame)
+        out = spec.run(section, inputs, scan, rng=scan_seed(cfg.run.seed, sid, stage), flame=flame)
         meta = {
             "inputs": {u: keys[u] for u in spec.upstream},
             "stage_version": spec.version,
             "warnings": list(scan.warnings),
         }
-        cache.write(task.stage, sid, key, out.save, meta)
-        cache.clear_failure(task.stage, sid)
-        return TaskResult(
-            task.stage, sid, "computed", key, time.perf_counter() - t0, warnings=list(scan.warnings)
-        )
+        cache.write(stage, sid, key, out.save, meta)
+        cache.clear_failure(stage, sid)
+        return TaskResult(stage, sid, "computed", key, time.perf_counter() - t0, warnings=list(scan.warnings))
     except HeadprepError as exc:
         err = exc.to_dict()
     except MemoryError:
         err = {
             "code": "E697",
-            "message": f"scan {sid!r}: out of memory in {task.stage}",
+            "message": f"scan {sid!r}: out of memory in {stage}",
             "hint": "run with fewer --workers or decimate the scan",
         }
     except Exception as exc:  # a bug or a library failure: keep the batch going
         LOG.debug("unexpected failure", exc_info=True)
         err = {
             "code": "E699",
-            "message": f"scan {sid!r}: unexpected {type(exc).__name__} in {task.stage}: {exc}",
+            "message": f"scan {sid!r}: unexpected {type(exc).__name__} in {stage}: {exc}",
             "hint": "rerun with -V for the traceback and report it",
             "traceback": traceback.format_exc(limit=8),
         }
     try:
-        cache.record_failure(task.stage, sid, key, err)
+        cache.record_failure(stage, sid, key, err)
     except OSError:
         pass
-    return TaskResult(task.stage, sid, "failed", key, time.perf_counter() - t0, error=err)
+    return TaskResult(stage, sid, "failed", key, time.perf_counter() - t0, error=err)
 
 
 def _load_row(row: ScanRow, root: Path):
@@ -244,33 +300,20 @@ def run_stage(
     progress=None,
 ) -> StageSummary:
     """Run one stage over ``rows`` with ``executor`` (see :mod:`headprep.executors`)."""
-    t0 = time.perf_counter()
-    summary = StageSummary(stage)
-    blocked = blocked or set()
-    cfg_json = cfg.model_dump_json()
-    tasks = []
-    for r in rows:
-        if r.scan_id in blocked:
-            summary.blocked.append(r.scan_id)
-            continue
-        tasks.append(Task(stage, r, cfg_json, str(cache_root), str(manifest.root), force))
-    task_id = progress.add_task(stage, total=len(tasks), rate="") if progress else None
-    done = 0
-    for res in executor.map(execute_task, tasks):
-        done += 1
-        if res.status == "computed":
-            summary.computed += 1
-        elif res.status == "cached":
-            summary.cached += 1
-        else:
-            summary.failed.append({"scan_id": res.scan_id, **(res.error or {})})
-        if res.warnings:
-            summary.warnings[res.scan_id] = res.warnings
-        if progress:
-            el = time.perf_counter() - t0
-            progress.update(task_id, advance=1, rate=f"{done / el:.2f} scans/s" if el > 0 else "")
-    summary.wall_s = time.perf_counter() - t0
-    return summary
+    summary = run_pipeline(
+        [stage],
+        cfg,
+        manifest,
+        cache_root,
+        executor=executor,
+        rows=rows,
+        force=force,
+        keep_going=True,
+        progress=progress,
+        blocked=blocked,
+        write=False,
+    )
+    return summary[0]
 
 
 def run_pipeline(
@@ -285,30 +328,93 @@ def run_pipeline(
     keep_going: bool = False,
     progress=None,
     on_stage=None,
+    blocked: set[str] | None = None,
+    write: bool = True,
 ) -> list[StageSummary]:
-    """Run stages in order. A scan that fails a stage is blocked downstream. Without
-    ``keep_going`` the run stops after the first stage with a failure."""
-    summaries, blocked = [], set()
-    for stage in stages:
-        s = run_stage(
-            stage,
-            cfg,
-            manifest,
-            cache_root,
-            executor=executor,
-            rows=rows,
-            force=force,
-            blocked=blocked,
-            progress=progress,
-        )
-        summaries.append(s)
+    """Run ``stages`` over ``rows``: one :class:`ChainTask` per scan (all its stages, in order,
+    in one worker: no barrier between stages, the scan parsed once).
+
+    A scan that fails a stage is blocked in the later stages. Without ``keep_going`` the
+    first failure cancels the chains that have not started (they count as ``not_run``;
+    running chains finish). ``blocked``: scan ids not to run at all (counted as blocked in
+    every stage). Summaries are in stage order, their lists in row order, whatever the
+    executor or the order in which chains finish.
+    """
+    t0 = time.perf_counter()
+    blocked = set(blocked or ())
+    cfg_json = cfg.model_dump_json()
+    summaries = {s: StageSummary(s) for s in stages}
+    chains = []
+    for r in rows:
+        if r.scan_id in blocked:
+            for s in summaries.values():
+                s.blocked.append(r.scan_id)
+            continue
+        chains.append(ChainTask(tuple(stages), r, cfg_json, str(cache_root), str(manifest.root), force))
+    bars = {s: progress.add_task(s, total=len(chains), rate="") for s in stages} if progress else {}
+    stopped, n_done = False, 0
+    for chain, got in zip(chains, executor.map(execute_chain, chains)):
+        if got is None:  # cancelled before it started
+            for s in stages:
+                summaries[s].not_run.append(chain.row.scan_id)
+            continue
+        if isinstance(got, Died):
+            got = _died_chain(chain, cfg, got.message)
+        failed = False
+        for res in got:
+            summ = summaries[res.stage]
+            if res.status == "computed":
+                summ.computed += 1
+            elif res.status == "cached":
+                summ.cached += 1
+            else:
+                failed = True
+                summ.failed.append({"scan_id": res.scan_id, **(res.error or {})})
+            if res.warnings:
+                summ.warnings[res.scan_id] = res.warnings
+            summ.wall_s += res.seconds
+        for s in stages[len(got) :]:
+            summaries[s].blocked.append(chain.row.scan_id)
+        n_done += 1
+        if progress:
+            rate = f"{n_done / max(time.perf_counter() - t0, 1e-9):.2f} scans/s"
+            for s in stages:
+                progress.update(bars[s], advance=1, rate=rate)
+        if failed and not keep_going and not stopped:
+            stopped = True
+            executor.cancel()
+    out = [summaries[s] for s in stages]
+    for s in out:
         if on_stage:
             on_stage(s)
-        blocked |= {f["scan_id"] for f in s.failed} | set(s.blocked)
-        if s.failed and not keep_going:
-            break
-    write_summary(cache_root, summaries, cfg)
-    return summaries
+    if write:
+        write_summary(cache_root, out, cfg)
+    return out
+
+
+def _died_chain(chain: ChainTask, cfg: PipelineConfig, message: str) -> list[TaskResult]:
+    """Results of a chain whose worker died: the stages found in the cache, then a failure
+    (E698) at the first stage that is not."""
+    cache = Cache(chain.cache_root)
+    root = Path(chain.dataset_root)
+    sid = chain.row.scan_id
+    out = []
+    for stage in chain.stages:
+        try:
+            key = stage_keys(stage, chain.row, cfg, root)[stage]
+        except HeadprepError:
+            key = ""
+        if key and cache.lookup(stage, sid, key) is not None:
+            out.append(TaskResult(stage, sid, "computed", key))
+            continue
+        err = {
+            "code": "E698",
+            "message": f"scan {sid!r}, stage {stage}: {message}",
+            "hint": "rerun; the cache keeps what finished (try fewer --workers if memory ran out)",
+        }
+        out.append(TaskResult(stage, sid, "failed", key, error=err))
+        break
+    return out
 
 
 def write_summary(cache_root: Path, summaries: list[StageSummary], cfg: PipelineConfig) -> Path:
