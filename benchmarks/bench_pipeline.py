@@ -199,9 +199,26 @@ def floor_sums(floor: dict) -> dict[str, tuple[float, float]]:
         sel = [v for (s, kd, n), v in per.items() if kd == kind and n in names]
         return sum(v["wall_s"] for v in sel), sum(v["cpu_s"] for v in sel)
 
-    f, e = total(pp.FLOOR), total(pp.EXTENDED)
+    f, e, q = total(pp.FLOOR), total(pp.EXTENDED), total(pp.QA_PRIMS)
     task = total(("execute_task (whole task)",), kind="part")
-    return {"floor": f, "extended": (f[0] + e[0], f[1] + e[1]), "in_process": task}
+    # cache + I/O of the runner (everything it does besides calling run(); QA PNG files included)
+    io_parts = (
+        "keys (scan hash, config)", "cache lookup", "load scan (OBJ + texture)", "npz write",
+        "fsync of the entry's files", "PLY export", "QA PNG encode + write",
+    ) + tuple(f"load {s} output" for s in STAGES)  # fmt: skip
+    io = total(io_parts, kind="part")
+    write, save = (
+        total(("cache write (save + meta + fsync + rename)",), "part"),
+        total(("Output.save (all files)",), "part"),
+    )
+    io = (io[0] + write[0] - save[0], io[1] + write[1] - save[1])  # + meta.json and the rename
+    return {
+        "floor": f,
+        "extended": (f[0] + e[0], f[1] + e[1]),
+        "all_prims": (f[0] + e[0] + q[0], f[1] + e[1] + q[1]),
+        "in_process": task,
+        "cache_io": io,
+    }
 
 
 # --------------------------------------------------------------------------- tables
@@ -321,14 +338,26 @@ def table_floor(floor: dict, runs: list[dict]) -> None:
             print(f"| {s} | {name} | {v['calls']:.1f} | {ms} | {where} |")
     sums = floor_sums(floor)
     (fw, fc), (ew, ec), (tw, tc) = sums["floor"], sums["extended"], sums["in_process"]
+    (aw, ac), (iw, ic) = sums["all_prims"], sums["cache_io"]
     print("\n| per scan | wall s | CPU s |")
     print("|---|---|---|")
     print(f"| floor (the listed primitives) | {fw:.2f} | {fc:.2f} |")
     print(
         f"| extended floor (+ render setup, embree lifts, sample views, fit closest) | {ew:.2f} | {ec:.2f} |"
     )
+    print(f"| every primitive call (extended + the QA images' igl calls) | {aw:.2f} | {ac:.2f} |")
     print(f"| in-process pipeline, steady state (sum of execute_task) | {tw:.2f} | {tc:.2f} |")
-    print(f"| in-process overhead vs floor | {tw / fw - 1:+.0%} | {tc / fc - 1:+.0%} |")
+    print(f"| in-process total vs floor | {tw / fw - 1:+.0%} | {tc / fc - 1:+.0%} |")
+    print(f"| in-process total vs every primitive call | {tw / aw - 1:+.0%} | {tc / ac - 1:+.0%} |")
+    print(
+        f"| of which cache + I/O (keys, lookups, scan parse, upstream loads, npz/PLY/PNG writes, "
+        f"meta, fsync, rename) | {iw:.2f} ({iw / aw:+.0%}) | {ic:.2f} ({ic / ac:+.0%}) |"
+    )
+    gw, gc = tw - aw - iw, tc - ac - ic
+    print(
+        f"| of which stage code around the primitives (numpy glue, QA image building) "
+        f"| {gw:.2f} ({gw / aw:+.0%}) | {gc:.2f} ({gc / ac:+.0%}) |"
+    )
     print(
         "\n| pipeline run | s/scan (wall) | overhead vs floor, wall | CPU s/scan | overhead vs floor, CPU |"
     )
@@ -338,6 +367,13 @@ def table_floor(floor: dict, runs: list[dict]) -> None:
         tag = f"{r['scans']} scans, {r['workers']} worker(s)"
         note = "" if r["workers"] == 1 else " (throughput: wall / scans)"
         print(f"| {tag}{note} | {ws:.2f} | {ws / fw - 1:+.0%} | {cs:.2f} | {cs / fc - 1:+.0%} |")
+    one = [r for r in runs if r["workers"] == 1]
+    if one:
+        print(
+            "\nScheduling + start-up per scan, 1 worker (CLI run s/scan minus the in-process steady "
+            "state; falls as start-up spreads over more scans): "
+            + ", ".join(f"{r['scans']} scans {r['wall_s'] / r['scans'] - tw:+.2f} s" for r in one)
+        )
 
     print("\n### Where the non-primitive time goes (in-process, ms per scan, wall)\n")
     parts = [

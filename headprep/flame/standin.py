@@ -22,6 +22,11 @@ x +-108, y -190..132, z -155..76; eyes 91.5 mm apart).
 
 from __future__ import annotations
 
+import hashlib
+import logging
+import os
+from pathlib import Path
+
 import numpy as np
 
 from headprep.flame.model import FLAME_PARENTS, FlameModel
@@ -33,6 +38,7 @@ MM = 1e-3
 UV_AXIS_Z = CENTRE[2] * MM  # the cylinder axis of the UV projection: x = 0, z = UV_AXIS_Z (m)
 UV_Y_RANGE = (-0.195, 0.135)  # heights (m) mapped to v = 0 and v = 1
 
+LOG = logging.getLogger("headprep")
 _CACHE: dict[int, dict[str, object]] = {}
 
 
@@ -56,6 +62,57 @@ def _build_arrays(seed: int) -> dict[str, object]:
     }
 
 
+def _code_hash() -> str:
+    """sha256 of the stand-in's source files: the disk memo is only valid for this code."""
+    h = hashlib.sha256()
+    here = Path(__file__).parent
+    for name in ("standin.py", "standin_bases.py", "standin_rig.py", "standin_template.py"):
+        h.update((here / name).read_bytes())
+    h.update(np.__version__.encode())
+    return h.hexdigest()[:16]
+
+
+def _memo_dir() -> Path | None:
+    """``$HEADPREP_STANDIN_CACHE``, else ``$XDG_CACHE_HOME/headprep`` (``~/.cache/headprep``);
+    ``HEADPREP_STANDIN_CACHE=off`` builds every time."""
+    env = os.environ.get("HEADPREP_STANDIN_CACHE")
+    if env == "off":
+        return None
+    if env:
+        return Path(env)
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "headprep"
+
+
+def _disk_memo(seed: int) -> dict[str, object]:
+    """The arrays of :func:`_build_arrays`, memoised on disk (building takes ~1.5-3 s and
+    every worker process of a run would pay it). The file name carries the seed and the hash
+    of the stand-in's code; it is written to a temporary name and renamed, so concurrent
+    workers never read a partial file. Any problem reading or writing it: build in memory."""
+    d = _memo_dir()
+    path = d / f"standin-seed{seed}-{_code_hash()}.npz" if d is not None else None
+    if path is not None and path.is_file():
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                flat = {k: z[k] for k in z.files}
+            masks = {k[5:]: v for k, v in flat.items() if k.startswith("mask:")}
+            return {**{k: v for k, v in flat.items() if not k.startswith("mask:")}, "masks": masks}
+        except (OSError, ValueError, KeyError):
+            LOG.debug("stand-in memo %s unreadable: rebuilding", path)
+    a = _build_arrays(seed)
+    if path is not None:
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            flat = {k: v for k, v in a.items() if isinstance(v, np.ndarray)}
+            flat |= {f"mask:{k}": v for k, v in a["masks"].items()}
+            tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+            with open(tmp, "wb") as fh:
+                np.savez(fh, **flat)
+            os.replace(tmp, path)
+        except OSError:
+            LOG.debug("stand-in memo %s not writable", path)
+    return a
+
+
 def make_standin(seed: int = 0) -> FlameModel:
     """The stand-in FLAME model for ``seed`` (deterministic; memoised per seed).
 
@@ -70,7 +127,7 @@ def make_standin(seed: int = 0) -> FlameModel:
     """
     seed = int(seed)
     if seed not in _CACHE:
-        _CACHE[seed] = _build_arrays(seed)
+        _CACHE[seed] = _disk_memo(seed)
     a = _CACHE[seed]
     arrays = {k: np.array(v, copy=True) for k, v in a.items() if isinstance(v, np.ndarray)}
     masks = {k: v.copy() for k, v in a["masks"].items()}

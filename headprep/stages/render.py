@@ -44,7 +44,7 @@ from headprep.scan import Scan
 from headprep.stages.base import StageConfig, StageSpec
 
 LOG = logging.getLogger("headprep")
-STAGE_VERSION = 1
+STAGE_VERSION = 2
 AXES = ("+x", "-x", "+y", "-y", "+z", "-z")
 
 
@@ -82,13 +82,13 @@ class Config(StageConfig):
 class Output:
     """Rendered views of one scan. V views, square images of S px."""
 
-    VERSION: ClassVar[int] = 1
+    VERSION: ClassVar[int] = 2
     scan_id: str
     unit: str  # the scan's unit ("mm", "cm", "m"): camera centres below are in it
     rgb_lit: np.ndarray  # (V, S, S, 3) uint8, albedo under the camera head-light
     rgb_unlit: np.ndarray  # (V, S, S, 3) uint8, albedo (texture / vertex colours / grey 0.7)
     depth: np.ndarray  # (V, S, S) float32, camera-frame z in METRES of the face_id/bary point, 0 = background
-    normal: np.ndarray  # (V, S, S, 3) float32 unit normals, scan frame, towards the camera; 0 = none
+    normal: np.ndarray  # (V, S, S, 3) float16 unit normals, scan frame, towards the camera; 0 = none
     mask: np.ndarray  # (V, S, S) bool, pixel covered by the scan (pyrender: GL coverage; a few
     #   silhouette pixels there have face_id -1 and the raster depth)
     face_id: np.ndarray  # (V, S, S) int32 scan face under the pixel centre, -1 = background
@@ -126,7 +126,7 @@ class Output:
         "rgb_lit": np.uint8,
         "rgb_unlit": np.uint8,
         "depth": np.float32,
-        "normal": np.float32,
+        "normal": np.float16,
         "mask": np.bool_,
         "face_id": np.int32,
         "bary": np.float32,
@@ -363,9 +363,11 @@ def run(
             "mask": np.zeros((n, size, size), dtype=bool),
             "face_id": np.full((n, size, size), -1, dtype=np.int32),
             "bary": np.zeros((n, size, size, 3), dtype=np.float32),
-            "normal": np.zeros((n, size, size, 3), dtype=np.float32),
+            "normal": np.zeros((n, size, size, 3), dtype=np.float16),
         }
+        normal32 = np.zeros((size, size, 3), dtype=np.float32)  # one view's normals, stored as float16
         for i in range(n):
+            normal32.fill(0.0)
             out = rb.ViewBuffers(
                 arrays["rgb_unlit"][i],
                 arrays["rgb_lit"][i],
@@ -373,9 +375,10 @@ def run(
                 arrays["mask"][i],
                 arrays["face_id"][i],
                 arrays["bary"][i],
-                arrays["normal"][i],
+                normal32,
             )
             backend.render(K[i], c2w[i], size, size, cfg.ambient, out=out)
+            arrays["normal"][i] = normal32
             arrays["depth"][i] = out.depth * scan.unit_to_m  # scan units -> metres
     finally:
         backend.close()

@@ -55,8 +55,9 @@ def test_buffers_are_consistent(head_render):
     assert fg.any(axis=(1, 2)).all()
     assert (out.mask == fg).all()  # embree: coverage = pixel-centre hits
     assert (out.depth[fg] > 0).all() and (out.depth[~fg] == 0).all()
+    F16 = 2e-3  # normals are stored as float16 (spacing 2^-11 near 1, 3 components)
     n = out.normal[fg].astype(np.float64)
-    np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0, rtol=0, atol=1e-5)
+    np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0, rtol=0, atol=F16)
     b = out.bary[fg].astype(np.float64)
     assert b.min() > -1e-5
     np.testing.assert_allclose(b.sum(1), 1.0, rtol=0, atol=1e-5)
