@@ -157,3 +157,69 @@ def test_summary_and_status(data, tmp_cache):
         load_config(None, ["run.seed=9"]), data, tmp_cache, runner.select_rows(data), ["render"]
     )
     assert st2["render"]["s0"] == "stale"
+
+
+def test_chain_parses_each_scan_once(data, tmp_cache, monkeypatch):
+    """One chain per scan: both stages run on one parsed scan (arrays read-only), in order."""
+    loads = []
+    orig = runner._load_row
+
+    def counting(row, root):
+        loads.append(row.scan_id)
+        return orig(row, root)
+
+    monkeypatch.setattr(runner, "_load_row", counting)
+    s_render, s_lmk = _run(data, tmp_cache)
+    good = ["s0", "s1", "s2", "s3"]
+    assert sorted(loads) == sorted(good + ["s_bad", "s_empty", "s_nan"])  # missing/escape fail before
+    for sid in good:
+        assert CALLS.index(sid) + 1 == CALLS.index("down:" + sid)  # render then landmarks, same worker
+    loads.clear()
+    _run(data, tmp_cache)  # everything cached: no scan is parsed at all
+    assert sorted(loads) == ["s_bad", "s_empty", "s_nan"]
+
+
+def test_scan_arrays_are_read_only_inside_a_chain(data, tmp_cache, monkeypatch):
+    def writes(cfg, inputs, scan, *, rng, flame):
+        scan.vertices[0] = 0.0
+        return FakeOutput(scan.vertices.mean(0))
+
+    monkeypatch.setitem(SPECS, "render", StageSpec("render", "render", 1, (), False, FakeOutput, writes))
+    (s_render, _) = _run(data, tmp_cache)
+    assert s_render.computed == 0
+    assert {f["code"] for f in s_render.failed if f["scan_id"] == "s0"} == {"E699"}
+
+
+def test_without_keep_going_unstarted_scans_are_not_run(data, tmp_cache):
+    cfg = load_config(None)
+    s_render, s_lmk = runner.run_pipeline(
+        ["render", "landmarks"], cfg, data, tmp_cache, executor=InProcess(), rows=runner.select_rows(data)
+    )
+    # rows in id order: s0..s3 run both stages, s_bad fails, the rest are cancelled
+    assert (s_render.computed, s_lmk.computed) == (4, 4)
+    assert [f["scan_id"] for f in s_render.failed] == ["s_bad"] and s_lmk.blocked == ["s_bad"]
+    rest = ["s_empty", "s_escape", "s_missing", "s_nan"]
+    assert s_render.not_run == rest and s_lmk.not_run == rest
+    assert not s_render.ok
+    assert not (tmp_cache / "render" / "s_nan").exists()
+
+
+def test_a_dead_worker_fails_its_scan_at_the_first_uncached_stage(data, tmp_cache):
+    """A chain whose process died: stages already in the cache count, the next fails E698."""
+    from headprep.executors import Died
+
+    good = [r for r in runner.select_rows(data) if r.scan_id in ("s0", "s1")]
+    cfg = load_config(None)
+    runner.run_pipeline(["render"], cfg, data, tmp_cache, executor=InProcess(), rows=good[:1])
+
+    class Dies(InProcess):
+        def map(self, fn, tasks):
+            for _ in tasks:
+                yield Died("worker process died: killed")
+
+    s_render, s_lmk = runner.run_pipeline(
+        ["render", "landmarks"], cfg, data, tmp_cache, executor=Dies(), rows=good, keep_going=True
+    )
+    assert s_render.computed == 1 and [f["scan_id"] for f in s_render.failed] == ["s1"]
+    assert [(f["scan_id"], f["code"]) for f in s_lmk.failed] == [("s0", "E698")]
+    assert s_lmk.blocked == ["s1"] and "killed" in s_lmk.failed[0]["message"]
