@@ -48,7 +48,12 @@ PY = ROOT / ".venv" / "bin" / "python"
 CLI = ROOT / ".venv" / "bin" / "headprep"
 CONFIG = ROOT / "pipelines" / "demo.toml"
 STAGES = ("render", "landmarks", "fit-flame", "sample", "skin-targets")
-THREAD_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+THREAD_ENV = {
+    "OMP_NUM_THREADS": "1",
+    "MKL_NUM_THREADS": "1",
+    "OPENBLAS_NUM_THREADS": "1",
+    "IGL_NUM_THREADS": "1",
+}
 MiB = 1024 * 1024
 
 

@@ -22,7 +22,13 @@ from dataclasses import dataclass
 
 from headprep.errors import HeadprepError
 
-_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS")
+_THREAD_VARS = (
+    "OMP_NUM_THREADS",
+    "OPENBLAS_NUM_THREADS",
+    "MKL_NUM_THREADS",
+    "NUMEXPR_NUM_THREADS",
+    "IGL_NUM_THREADS",  # libigl reads it once, at its first parallel call
+)
 
 
 def pin_threads(n: int = 1) -> None:

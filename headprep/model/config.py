@@ -37,6 +37,12 @@ class GeometryConfig(StageConfig):
     init_bias: float = Field(1.0, description="last-layer bias of the geometric initialisation")
     weight_norm: bool = Field(True, description="weight-normalised linear layers")
     softplus_beta: float = Field(100.0, description="Softplus beta of the hidden activations")
+    logit_scale: float = Field(
+        1.0,
+        description="the occupancy logit is this times the MLP output (1: the reference). The "
+        "geometric init gives logits of about -(distance to a ball), so a near-surface point 0.01 "
+        "away starts at |logit| 0.01; a larger scale makes the BCE sharp from the start",
+    )
 
 
 class SkinningConfig(StageConfig):
@@ -135,10 +141,16 @@ class ModelConfig(StageConfig):
 
     @classmethod
     def tiny(cls) -> "ModelConfig":
-        """Small preset for CPU tests and demos (same structure, ~1 % of the parameters)."""
+        """Small preset for CPU tests and demos (same structure, ~1 % of the parameters).
+
+        The generator volume is (8, 16, 32, 32): 2 upsamplings of a (4, 8, 8) constant (cells
+        of 11 mm across and 22 mm deep on a head). On the 4-scan demo overfit (400 steps) a
+        (2, 4, 4) constant gave held-out volumetric IoU 0.92-0.94 and near-surface IoU
+        0.68-0.71; this one 0.93-0.95 and 0.70-0.73.
+        """
         return cls(
             dim_shape=16,
-            generator=GeneratorConfig(const_channels=16, const_size=(2, 4, 4), channels=(16, 8), n_adain=1),
+            generator=GeneratorConfig(const_channels=16, const_size=(4, 8, 8), channels=(16, 8), n_adain=1),
             geometry=GeometryConfig(width=64, depth=3, skip_in=(3,), multires=4),
             skinning=SkinningConfig(width=32, depth=3, blend_head_layer=2),
             shape_removal=ShapeRemovalConfig(width=32, depth=3),
@@ -202,8 +214,16 @@ class TrainConfig(StageConfig):
 
     @classmethod
     def tiny(cls) -> "TrainConfig":
-        """Small preset: a few hundred points per scan, short runs, a larger learning rate."""
+        """Small preset: a few hundred points per scan, short runs, a larger learning rate.
+
+        The skinning-weight term of the FLAME loss weighs 2.0 (reference 0.2): with the
+        32-wide C and a few hundred steps, at 0.2 the learned weights stall at one constant
+        output over the whole head (0.89 on the head bone, L1 0.22 to FLAME's); at 2.0 they
+        reach a median L1 of 0.06 in 400 steps on the demo data
+        (tests/model/test_train_issue_demo_overfit.py).
+        """
         return cls(
+            flame_weight_w=2.0,
             lr=3e-3,
             batch_size=2,
             points_near=256,

@@ -5,21 +5,35 @@ pipeline to ``skin-targets`` through the CLI (``pipelines/demo.toml``). The cach
 (:func:`headprep.train.data_sources.cache_dataset`) loads each scan's sample-stage occupancy
 points; a seeded 20 % of every scan's points is held out and training sees only the rest.
 
-Measured (posed-space IoU over the held-out points of each scan, half near-surface, half
-uniform in the sample box; skinning = L1 over the 5 joints of C at the canonical zero-shape
-FLAME6 vertices vs FLAME's weights, median over the vertices):
+Measured in posed space on the held-out points of each scan, split as the sample stage
+draws them:
 
-- at initialisation: IoU 0.37-0.38, skinning L1 median 1.60;
-- after 400 steps at lr 3e-3 (this test; 256 + 64 points per scan, batch 2, 118 s of
-  training CPU): IoU 0.717 / 0.743 / 0.726 / 0.738 (near-surface points alone about 0.68-0.71),
-  skinning L1 median 0.219 (p90 0.70);
-- lr 5e-3 is worse, not better: mean IoU 0.58 / 0.59 / 0.56 / 0.69 after 200 / 400 / 600 / 800 steps,
-  skinning L1 median 0.20-0.22; the training-batch IoU plateaus near 0.6-0.7 too.
+- **volumetric IoU** (the Occupancy Networks definition: points uniform in the sample box,
+  here the held-out half of the sample's uniform points) — the issue's ">= 0.9";
+- **near-surface IoU** (the held-out points drawn N(0, 0.01^2) = 1.7 mm around the surface):
+  a far stricter figure (a surface 0.5 mm off flips ~25 % of these points; the scans' own
+  0.2 mm noise alone flips an estimated ~4 %), recorded and checked against a floor, not against 0.9;
+- **skinning** = L1 over the 5 joints of C at the canonical zero-shape FLAME6 vertices vs
+  FLAME's weights, median over the vertices — the issue's "<= 0.1".
 
-The issue asks for IoU >= 0.9 and a median L1 <= 0.1. Neither is reached in a CI budget of
-about 3 CPU minutes with the tiny config, so the test asserts what is reached (with a
-margin) and that training improved on the initialisation; ``IOU_GOAL`` / ``SKIN_GOAL``
-keep the issue's targets for the record.
+Measured here (600 steps at lr 3e-3, 256 + 64 points per scan, batch 2, 184 s of training
+CPU; at initialisation the geometric-init ball gives volumetric IoU 0.14-0.16, near-surface
+0.59-0.60 (nearly every near point "inside") and skinning L1 1.60):
+
+- volumetric IoU 0.950 / 0.938 / 0.928 / 0.934;
+- near-surface IoU 0.72 / 0.68 / 0.65 / 0.74 (all held-out points together 0.69-0.77);
+- skinning L1 median 0.037, p90 0.34 (largest on the eyeballs, 1.2-1.4 median, inside the
+  scan where no sample point has them nearest, and the neck, 0.23, under the shoulders;
+  figures by region from a 400-step run: scalp 0.004, nose 0.001, face 0.06).
+
+The previous tiny preset (FLAME skinning term at the reference weight 0.2, a (2, 4, 4)
+generator constant) reached volumetric IoU 0.92-0.94 and near-surface 0.68-0.71 in 400
+steps, but its skinning stalled at L1 0.22 (one constant output, 0.89 on the head bone,
+over the whole head); see :meth:`headprep.model.config.TrainConfig.tiny`.
+
+The issue asks for IoU >= 0.9 and a median L1 <= 0.1: the test asserts both (volumetric
+IoU of every scan, median L1), plus the near-surface floor and the gain over the
+initialisation on all held-out points.
 """
 
 import dataclasses
@@ -45,11 +59,10 @@ from headprep.train.stage1 import train_stage1
 REPO = Path(__file__).resolve().parents[2]
 N_SCANS = 4
 HOLD_OUT = 0.2  # fraction of each scan's occupancy points kept out of training
-STEPS, LR = 400, 3e-3
-IOU_GOAL, SKIN_GOAL = 0.9, 0.1  # the issue's targets (not reached in this budget, see above)
-IOU_MIN = 0.65  # asserted: every scan's held-out posed IoU
-SKIN_MAX = 0.3  # asserted: median per-vertex L1 of the learned skinning weights
-CPU_BUDGET_S = 180.0  # training CPU seconds
+STEPS, LR = 600, 3e-3
+IOU_GOAL, SKIN_GOAL = 0.9, 0.1  # the issue's targets: volumetric IoU of every scan, median L1
+NEAR_IOU_MIN = 0.62  # near-surface IoU of every scan (0.59-0.60 at initialisation, see above)
+CPU_BUDGET_S = 240.0  # training CPU seconds
 
 
 @pytest.fixture(scope="module")
@@ -107,18 +120,25 @@ def _split(ds: Stage1Dataset, seed: int = 0):
                 occ_uniform=s.occ_uniform[keep],
             )
         )
-        held.append((s.occ_points[hold], s.occ_labels[hold] > 0.5, s.flame))
+        held.append((s.occ_points[hold], s.occ_labels[hold] > 0.5, s.occ_uniform[hold], s.flame))
     return train, held
 
 
-def _held_out_iou(model: GANHead, held) -> list[float]:
-    ious = []
-    for i, (pts, gt, flame) in enumerate(held):
+def _iou(pred: np.ndarray, gt: np.ndarray) -> float:
+    return float((pred & gt).sum() / (pred | gt).sum())
+
+
+def _held_out_iou(model: GANHead, held) -> dict[str, list[float]]:
+    """Per scan: IoU of the held-out uniform points ("volume"), near-surface points ("near"), all."""
+    out = {"volume": [], "near": [], "all": []}
+    for i, (pts, gt, uniform, flame) in enumerate(held):
         fp = FlameParams.from_numpy({k: np.asarray(v)[None] for k, v in flame.items()}, dtype=torch.float32)
         logits = model.eval().posed_logits(torch.from_numpy(pts).float()[None], fp, torch.tensor([i]))
         pred = logits[0].cpu().numpy() > 0
-        ious.append(float((pred & gt).sum() / (pred | gt).sum()))
-    return ious
+        out["volume"].append(_iou(pred[uniform], gt[uniform]))
+        out["near"].append(_iou(pred[~uniform], gt[~uniform]))
+        out["all"].append(_iou(pred, gt))
+    return out
 
 
 def _skinning_l1(model: GANHead) -> np.ndarray:
@@ -138,7 +158,7 @@ def test_overfit_four_demo_scans(demo_cache, tmp_path):
     full = cache_dataset(cfg, flame, with_nn=False)
     assert len(full) == N_SCANS
     train_scans, held = _split(full)
-    assert all(len(p) > 10_000 for p, _, _ in held)
+    assert all(uniform.sum() > 10_000 and (~uniform).sum() > 10_000 for _, _, uniform, _ in held)
     ds = Stage1Dataset.from_scans(train_scans, cfg.train.points_near, cfg.train.points_uniform)
     torch.manual_seed(cfg.train.seed)
     init = GANHead(cfg.model, flame, N_SCANS, cfg.train)
@@ -148,12 +168,15 @@ def test_overfit_four_demo_scans(demo_cache, tmp_path):
     cpu = time.process_time() - t0
     ious, l1 = _held_out_iou(res.model, held), _skinning_l1(res.model)
     skin = float(np.median(l1))
+    r = lambda v: np.round(v, 3).tolist()  # noqa: E731
     print(
-        f"held-out posed IoU {np.round(iou0, 3)} at init -> {np.round(ious, 3)} after {res.step} steps "
-        f"({cpu:.0f} s CPU); skinning L1 median {skin0:.3f} -> {skin:.3f} (p90 {np.quantile(l1, 0.9):.3f}); "
+        f"held-out posed IoU after {res.step} steps ({cpu:.0f} s CPU): volumetric {r(iou0['volume'])} -> "
+        f"{r(ious['volume'])}, near-surface {r(iou0['near'])} -> {r(ious['near'])}, all {r(ious['all'])}; "
+        f"skinning L1 median {skin0:.3f} -> {skin:.3f} (p90 {np.quantile(l1, 0.9):.3f}); "
         f"goals IoU {IOU_GOAL}, L1 {SKIN_GOAL}"
     )
-    assert min(ious) >= IOU_MIN, f"held-out posed IoU {ious} (at init {iou0})"
-    assert min(ious) > max(iou0) + 0.2
-    assert skin <= SKIN_MAX and skin < skin0, f"skinning L1 median {skin:.3f} (at init {skin0:.3f})"
+    assert min(ious["volume"]) >= IOU_GOAL, f"held-out volumetric IoU {ious['volume']} (at init {iou0})"
+    assert skin <= SKIN_GOAL, f"skinning L1 median {skin:.3f} (at init {skin0:.3f})"
+    assert min(ious["near"]) >= NEAR_IOU_MIN, ious
+    assert min(ious["all"]) > max(iou0["all"]) + 0.2, (ious, iou0)
     assert cpu < CPU_BUDGET_S, f"training took {cpu:.0f} s of CPU"
