@@ -37,12 +37,6 @@ class GeometryConfig(StageConfig):
     init_bias: float = Field(1.0, description="last-layer bias of the geometric initialisation")
     weight_norm: bool = Field(True, description="weight-normalised linear layers")
     softplus_beta: float = Field(100.0, description="Softplus beta of the hidden activations")
-    logit_scale: float = Field(
-        1.0,
-        description="the occupancy logit is this times the MLP output (1: the reference). The "
-        "geometric init gives logits of about -(distance to a ball), so a near-surface point 0.01 "
-        "away starts at |logit| 0.01; a larger scale makes the BCE sharp from the start",
-    )
 
 
 class SkinningConfig(StageConfig):

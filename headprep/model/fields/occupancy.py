@@ -43,7 +43,6 @@ class OccupancyField(nn.Module):
             weight_norm=m.weight_norm,
             softplus_beta=m.softplus_beta,
         )
-        self.logit_scale = m.logit_scale
 
     def get_out_dim(self) -> int:
         return 1
@@ -61,4 +60,4 @@ class OccupancyField(nn.Module):
         """Shape-neutral points (B, P, 3) -> logits (B, P) and features (B, P, feature_dim)."""
         feat = sample_volume(volume, x_n).to(x_n.dtype)
         out, hidden = self.mlp(x_n, feat)
-        return self.logit_scale * out[..., 0], hidden[-1]
+        return out[..., 0], hidden[-1]
