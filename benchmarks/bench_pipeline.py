@@ -131,7 +131,6 @@ def run_cli(manifest: Path, cache: Path, n: int, workers: int, log: Path) -> dic
         "cpu_s": ru.ru_utime + ru.ru_stime,
         "ru_maxrss_kb": ru.ru_maxrss,
         "procs": sorted(procs.values(), key=lambda d: (d["role"], -d["hwm_kb"])),
-        "rss_by_stage_kb": rss_by_stage(procs, stage_wall, wall, workers),
         "stage_wall_s": stage_wall,
         "computed": {s["stage"]: s["computed"] for s in summary["stages"]},
         "failed": sum(len(s["failed"]) + len(s["blocked"]) for s in summary["stages"]),
@@ -141,23 +140,6 @@ def run_cli(manifest: Path, cache: Path, n: int, workers: int, log: Path) -> dic
         "uptime_after": up1,
         "cache_bytes": pp.cache_sizes(cache),
     }
-
-
-def rss_by_stage(procs: dict, stage_wall: dict[str, float], wall: float, workers: int) -> dict:
-    """Per stage, over the processes doing the work (the main with 1 worker, else the pool
-    workers): the largest VmRSS sample inside the stage's window and the largest VmHWM at its
-    end. Windows are placed backwards from the process exit (the stages run back to back and
-    only the summary print and pool shutdown follow them), so they are good to ~1 s."""
-    role = "main" if workers == 1 else "worker"
-    series = [p["series"] for p in procs.values() if p["role"] == role]
-    out, end = {}, wall
-    for stage in reversed(list(stage_wall)):
-        start = end - stage_wall[stage]
-        rss = [r for s in series for t, r, _ in s if start <= t <= end]
-        hwm = [max([h for t, _, h in s if t <= end], default=0) for s in series]
-        out[stage] = {"max_rss_kb": max(rss, default=0), "hwm_at_end_kb": max(hwm, default=0)}
-        end = start
-    return dict(reversed(list(out.items())))
 
 
 # --------------------------------------------------------------------------- part 2
@@ -259,27 +241,13 @@ def table_runs(runs: list[dict]) -> None:
 
 
 def table_stages(runs: list[dict]) -> None:
-    print("\n### Stage wall s per scan (share of the summed stage walls)\n")
+    print("\n### Stage s per scan, summed over the scans (share of the total)\n")
     print("| scans | workers | " + " | ".join(STAGES) + " |")
     print("|---|---|" + "---|" * len(STAGES))
     for r in runs:
         tot = sum(r["stage_wall_s"].values()) or 1.0
         walls = [r["stage_wall_s"].get(s, 0.0) for s in STAGES]
         cells = [f"{w / r['scans']:.2f} ({100 * w / tot:.0f} %)" for w in walls]
-        print(f"| {r['scans']} | {r['workers']} | " + " | ".join(cells) + " |")
-
-
-def table_rss(runs: list[dict]) -> None:
-    print(
-        "\n### Memory by stage, MiB: largest VmRSS sample in the stage / VmHWM at its end (working procs)\n"
-    )
-    print("| scans | workers | " + " | ".join(STAGES) + " |")
-    print("|---|---|" + "---|" * len(STAGES))
-    for r in runs:
-        m = r.get("rss_by_stage_kb", {})
-        cells = [
-            f"{_mib(m[s]['max_rss_kb'])} / {_mib(m[s]['hwm_at_end_kb'])}" if s in m else "-" for s in STAGES
-        ]
         print(f"| {r['scans']} | {r['workers']} | " + " | ".join(cells) + " |")
 
 
@@ -301,7 +269,8 @@ def table_cache(runs: list[dict]) -> None:
 def table_scaling(runs: list[dict]) -> None:
     print("\n### 3. Scaling 1 -> 2 workers\n")
     print(
-        "| scans | wall s, 1 w | wall s, 2 w | speed-up (wall) | speed-up (stages) | load before (1 w/2 w) |"
+        "| scans | wall s, 1 w | wall s, 2 w | speed-up (wall) | stage s per scan, 1 w / 2 w "
+        "| load before (1 w/2 w) |"
     )
     print("|---|---|---|---|---|---|")
     by = {(r["scans"], r["workers"]): r for r in runs}
@@ -309,11 +278,15 @@ def table_scaling(runs: list[dict]) -> None:
         a, b = by.get((n, 1)), by.get((n, 2))
         if not (a and b):
             continue
-        sa, sb = sum(a["stage_wall_s"].values()), sum(b["stage_wall_s"].values())
+        sa, sb = sum(a["stage_wall_s"].values()) / n, sum(b["stage_wall_s"].values()) / n
         print(
             f"| {n} | {a['wall_s']:.1f} | {b['wall_s']:.1f} | {a['wall_s'] / b['wall_s']:.2f} | "
-            f"{sa / sb:.2f} | {a['load_before'][0]:.2f} / {b['load_before'][0]:.2f} |"
+            f"{sa:.2f} / {sb:.2f} | {a['load_before'][0]:.2f} / {b['load_before'][0]:.2f} |"
         )
+    print(
+        "\n(stage s per scan: the time a scan's stages take inside its worker; with 2 workers each "
+        "scan takes longer, the two workers sharing caches and memory bandwidth.)"
+    )
 
 
 def table_floor(floor: dict, runs: list[dict]) -> None:
@@ -364,20 +337,25 @@ def table_floor(floor: dict, runs: list[dict]) -> None:
         f"| {gw:.2f} ({gw / aw:+.0%}) | {gc:.2f} ({gc / ac:+.0%}) |"
     )
     print(
-        "\n| pipeline run | s/scan (wall) | overhead vs floor, wall | CPU s/scan | overhead vs floor, CPU |"
+        "\n| pipeline run (the CLI, start-up included) | s/scan (wall) | vs floor, wall "
+        "| vs every primitive call, wall | CPU s/scan | vs every primitive call, CPU |"
     )
-    print("|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|")
     for r in runs:
         ws, cs = r["wall_s"] / r["scans"], r["cpu_s"] / r["scans"]
         tag = f"{r['scans']} scans, {r['workers']} worker(s)"
-        note = "" if r["workers"] == 1 else " (throughput: wall / scans)"
-        print(f"| {tag}{note} | {ws:.2f} | {ws / fw - 1:+.0%} | {cs:.2f} | {cs / fc - 1:+.0%} |")
+        if r["workers"] == 1:
+            ratios = f"{ws / fw - 1:+.0%} | {ws / aw - 1:+.0%} | {cs:.2f} | {cs / ac - 1:+.0%}"
+            print(f"| {tag} | {ws:.2f} | {ratios} |")
+        else:  # wall per scan is throughput here: compare the CPU
+            print(f"| {tag} (throughput) | {ws:.2f} | - | - | {cs:.2f} | {cs / ac - 1:+.0%} |")
     one = [r for r in runs if r["workers"] == 1]
     if one:
+        stage_s = ", ".join(f"{sum(r['stage_wall_s'].values()) / r['scans']:.2f}" for r in one)
         print(
-            "\nScheduling + start-up per scan, 1 worker (CLI run s/scan minus the in-process steady "
-            "state; falls as start-up spreads over more scans): "
-            + ", ".join(f"{r['scans']} scans {r['wall_s'] / r['scans'] - tw:+.2f} s" for r in one)
+            f"\nThe in-process steady state ({tw:.2f} s per scan) is {k} scans under the probe (a timer "
+            f"around every primitive and runner step); the 1-worker CLI runs' stages take {stage_s} s "
+            "per scan unprobed, over all their scans. The CLI rows are the overhead to read."
         )
 
     print("\n### Where the non-primitive time goes (in-process, ms per scan, wall)\n")
@@ -426,7 +404,6 @@ def report(results: list[dict]) -> None:
     if runs:
         table_runs(runs)
         table_stages(runs)
-        table_rss(runs)
         table_cache(runs)
     if floors:
         table_floor(floors[-1], runs)
