@@ -44,7 +44,6 @@ from pathlib import Path
 from typing import ClassVar, Literal
 
 import numpy as np
-import torch
 from pydantic import Field
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
@@ -300,6 +299,8 @@ def run(
     colors = np.clip(scan.colors_at(fid, bary), 0.0, 1.0)
 
     # 4. views about the fitted root joint J0 (posed; equals rest J0 + transl)
+    import torch  # here, not at import: the config (and a run's main process) need no torch
+
     with torch.no_grad():
         joints = flame.layer()(fit.params())["joints"][0].numpy().astype(np.float64)
     J0 = apply(T_f2t, joints[:1])[0]
