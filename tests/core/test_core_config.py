@@ -38,3 +38,18 @@ def test_non_semantic_fields_left_out_of_semantic_dict():
     b = load_config(None, ["run.workers=8"]).semantic_dict()
     assert a == b
     assert load_config(None, ["run.seed=1"]).semantic_dict() != a
+
+
+def test_the_coordinator_imports_no_heavy_libraries():
+    """A run's main process only loads configs, manifests and hands out tasks: importing what it
+    needs pulls in neither torch nor igl, dlib or trimesh (each worker pays those itself)."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, headprep.cli, headprep.config, headprep.runner, headprep.executors\n"
+        "import headprep.report_text\n"
+        "print(sorted(m for m in ('torch', 'igl', 'dlib', 'trimesh', 'pyrender') if m in sys.modules))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]", out.stdout
