@@ -1,7 +1,8 @@
 """Drive stages over the scans of a manifest: keys, cache lookups, execution, summaries.
 
-The per-scan unit of work (:func:`execute_task`) is a plain function of plain data, so the
-same code runs in-process, in a local process pool or as a Ray task. Stages never see the
+The per-scan unit of work (:func:`execute_chain`: one scan, its stages in order) is a plain
+function of plain data, so the same code runs in-process, in a local process pool or as a
+Ray task. Stages never see the
 cache: this module loads their inputs, calls ``run`` and commits the ``Output`` atomically.
 """
 
@@ -28,18 +29,6 @@ from headprep.scan import load_scan, scan_content_hash
 from headprep.stages import STAGE_ORDER, get_spec
 
 LOG = logging.getLogger("headprep")
-
-
-@dataclass(frozen=True)
-class Task:
-    """One stage on one scan, as plain data (picklable for any executor)."""
-
-    stage: str
-    row: ScanRow
-    config_json: str
-    cache_root: str
-    dataset_root: str
-    force: bool = False
 
 
 @dataclass
@@ -143,14 +132,6 @@ class ChainTask:
     cache_root: str
     dataset_root: str
     force: bool = False
-
-
-def execute_task(task: Task) -> TaskResult:
-    """Run one stage on one scan (or find it cached). Never raises for per-scan errors."""
-    chain = ChainTask(
-        (task.stage,), task.row, task.config_json, task.cache_root, task.dataset_root, task.force
-    )
-    return execute_chain(chain)[0]
 
 
 def execute_chain(task: ChainTask) -> list[TaskResult]:
@@ -285,35 +266,6 @@ def select_rows(
         i, n = shard
         rows = [r for r in rows if int(hashlib.sha256(r.scan_id.encode()).hexdigest()[:8], 16) % n == i]
     return rows
-
-
-def run_stage(
-    stage: str,
-    cfg: PipelineConfig,
-    manifest: Manifest,
-    cache_root: Path,
-    *,
-    executor,
-    rows: list[ScanRow],
-    force: bool = False,
-    blocked: set[str] | None = None,
-    progress=None,
-) -> StageSummary:
-    """Run one stage over ``rows`` with ``executor`` (see :mod:`headprep.executors`)."""
-    summary = run_pipeline(
-        [stage],
-        cfg,
-        manifest,
-        cache_root,
-        executor=executor,
-        rows=rows,
-        force=force,
-        keep_going=True,
-        progress=progress,
-        blocked=blocked,
-        write=False,
-    )
-    return summary[0]
 
 
 def run_pipeline(
@@ -458,11 +410,10 @@ def scan_status(
 __all__ = [
     "STAGE_ORDER",
     "StageSummary",
-    "Task",
+    "ChainTask",
     "TaskResult",
-    "execute_task",
+    "execute_chain",
     "run_pipeline",
-    "run_stage",
     "scan_status",
     "select_rows",
     "stage_keys",
