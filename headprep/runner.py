@@ -280,29 +280,19 @@ def run_pipeline(
     keep_going: bool = False,
     progress=None,
     on_stage=None,
-    blocked: set[str] | None = None,
-    write: bool = True,
 ) -> list[StageSummary]:
     """Run ``stages`` over ``rows``: one :class:`ChainTask` per scan (all its stages, in order,
     in one worker: no barrier between stages, the scan parsed once).
 
     A scan that fails a stage is blocked in the later stages. Without ``keep_going`` the
     first failure cancels the chains that have not started (they count as ``not_run``;
-    running chains finish). ``blocked``: scan ids not to run at all (counted as blocked in
-    every stage). Summaries are in stage order, their lists in row order, whatever the
+    running chains finish). Summaries are in stage order, their lists in row order, whatever the
     executor or the order in which chains finish.
     """
     t0 = time.perf_counter()
-    blocked = set(blocked or ())
     cfg_json = cfg.model_dump_json()
     summaries = {s: StageSummary(s) for s in stages}
-    chains = []
-    for r in rows:
-        if r.scan_id in blocked:
-            for s in summaries.values():
-                s.blocked.append(r.scan_id)
-            continue
-        chains.append(ChainTask(tuple(stages), r, cfg_json, str(cache_root), str(manifest.root), force))
+    chains = [ChainTask(tuple(stages), r, cfg_json, str(cache_root), str(manifest.root), force) for r in rows]
     bars = {s: progress.add_task(s, total=len(chains), rate="") for s in stages} if progress else {}
     stopped, n_done = False, 0
     for chain, got in zip(chains, executor.map(execute_chain, chains)):
@@ -339,8 +329,7 @@ def run_pipeline(
     for s in out:
         if on_stage:
             on_stage(s)
-    if write:
-        write_summary(cache_root, out, cfg)
+    write_summary(cache_root, out, cfg)
     return out
 
 
