@@ -139,7 +139,10 @@ class RayExecutor(InProcess):
         refs = [self._remote[fn].remote(fn, t) for t in tasks]
         for ref in refs:
             if self._cancelled:
-                self.ray.cancel(ref)
+                try:
+                    self.ray.cancel(ref)  # a no-op for a finished task
+                except Exception:  # noqa: BLE001 - a cancel that fails leaves the task to finish
+                    pass
                 yield None
                 continue
             try:
