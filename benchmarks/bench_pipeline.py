@@ -43,22 +43,21 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import pipeline_probe as pp  # noqa: E402
 
+from headprep.stages import STAGE_ORDER  # noqa: E402  (importlib only: no start-up cost)
+
 ROOT = Path(__file__).resolve().parents[1]
 PY = ROOT / ".venv" / "bin" / "python"
 CLI = ROOT / ".venv" / "bin" / "headprep"
 CONFIG = ROOT / "pipelines" / "demo.toml"
-STAGES = ("render", "landmarks", "fit-flame", "sample", "skin-targets")
-THREAD_ENV = {
-    "OMP_NUM_THREADS": "1",
-    "MKL_NUM_THREADS": "1",
-    "OPENBLAS_NUM_THREADS": "1",
-    "IGL_NUM_THREADS": "1",
-}
+STAGES = STAGE_ORDER
 MiB = 1024 * 1024
 
 
 def child_env() -> dict[str, str]:
-    return {**os.environ, **THREAD_ENV}
+    """This environment with every thread pool at 1 thread (the variables the pool workers pin)."""
+    from headprep.executors import THREAD_VARS  # here: the floor worker times its own imports
+
+    return {**os.environ, **dict.fromkeys(THREAD_VARS, "1")}
 
 
 def uptime() -> str:

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 from headprep.errors import HeadprepError
 
-_THREAD_VARS = (
+THREAD_VARS = (
     "OMP_NUM_THREADS",
     "OPENBLAS_NUM_THREADS",
     "MKL_NUM_THREADS",
@@ -32,7 +32,7 @@ _THREAD_VARS = (
 
 
 def pin_threads(n: int = 1) -> None:
-    for var in _THREAD_VARS:
+    for var in THREAD_VARS:
         os.environ[var] = str(n)
     try:
         import torch

@@ -20,7 +20,6 @@ def _same(a, b) -> bool:
 
 
 def test_memo_equals_fresh_build_and_bad_file_is_rebuilt(tmp_path, monkeypatch):
-    monkeypatch.setenv("HEADPREP_STANDIN_CACHE", str(tmp_path))
     monkeypatch.setattr(standin, "_CACHE", {})
     monkeypatch.setenv("HEADPREP_STANDIN_CACHE", "off")
     fresh = _arrays(standin.make_standin(3))
