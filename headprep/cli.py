@@ -19,6 +19,8 @@ config_app = typer.Typer(no_args_is_help=True, help="Inspect pipeline configs.")
 app.add_typer(manifest_app, name="manifest")
 app.add_typer(export_app, name="export")
 app.add_typer(config_app, name="config")
+cache_app = typer.Typer(no_args_is_help=True, help="Check and clean a stage cache (checksums, unused entries).")
+app.add_typer(cache_app, name="cache")
 
 ConfigOpt = Annotated[Path | None, typer.Option("--config", "-c", help="pipeline preset, e.g. pipelines/demo.toml")]
 ManifestOpt = Annotated[Path, typer.Option("--manifest", "-m", help="manifest CSV")]
@@ -36,10 +38,14 @@ DEFAULT_CACHE = Path("headprep-cache")
 # fmt: on
 
 
-def _fail(exc: HeadprepError, code: int = 1):
+def _fail(exc: HeadprepError, code: int | None = None):
+    """Print the coded error and exit: 2 for usage and config errors (E4xx, E901, E902),
+    else 1 (unless ``code`` says otherwise)."""
     from headprep.console import ERR_CONSOLE
 
     ERR_CONSOLE.print(f"[red]{exc}[/red]", markup=True, highlight=False)
+    if code is None:
+        code = 2 if exc.code.startswith("E4") or exc.code in ("E901", "E902") else 1
     raise typer.Exit(code=code)
 
 
@@ -67,6 +73,7 @@ def _stages(opts: dict, stages: list[str]) -> None:
     from headprep.console import CONSOLE, stage_progress
     from headprep.executors import make_executor
     from headprep.manifest import read_manifest
+    from headprep.pathcheck import check_cache
     from headprep.report_text import print_summary
     from headprep.runner import run_pipeline, select_rows
     from headprep.stages import get_spec
@@ -84,8 +91,9 @@ def _stages(opts: dict, stages: list[str]) -> None:
         )
     try:
         cfg = load_config(opts["config"], opts["set"] or [])
+        check_cache(opts["cache"])
         manifest = read_manifest(opts["manifest"], opts["root"])
-        workers = opts["workers"] or cfg.run.workers
+        workers = opts["workers"] if opts["workers"] is not None else cfg.run.workers
         rows = select_rows(manifest, _parse_shard(opts["shard"]))
         executor = make_executor(opts["executor"] or cfg.run.executor, workers, opts["address"])
         with executor, stage_progress() as progress:
@@ -99,10 +107,10 @@ def _stages(opts: dict, stages: list[str]) -> None:
                 force=opts["force"],
                 keep_going=opts["keep_going"],
                 progress=progress,
+                on_stage=lambda s: print_summary(CONSOLE, [s]),  # printed before the summary file is written
             )
     except HeadprepError as exc:
         _fail(exc)
-    print_summary(CONSOLE, summaries)
     if any(not s.ok for s in summaries):
         raise typer.Exit(code=1)
 
@@ -226,9 +234,11 @@ def generate_cli(checkpoint: CkptOpt, out: Annotated[Path, typer.Option("--out",
     from headprep.console import CONSOLE
     from headprep.infer.avatars import load_model
     from headprep.infer.generate import GenerateSettings, generate
+    from headprep.pathcheck import check_out
     from headprep.train.stage2_config import MeshConfig
     _setup_logging(verbose)
     try:
+        check_out(out)
         lm = load_model(checkpoint, device=device)
         s = GenerateSettings(n=n, seed=seed, scale=scale, sigma=sigma, interpolate=interpolate, steps=steps,
                              mesh=MeshConfig(resolution=resolution), views=views, size=size)
@@ -259,6 +269,8 @@ def animate_cli(checkpoint: CkptOpt, out: Annotated[Path, typer.Option("--out", 
     if (avatar is None) == (scan is None):
         _fail(HeadprepError("E902", "give exactly one of --avatar FILE and --scan ID", "e.g. --avatar generated/sample_000/avatar.npz"), 2)
     try:
+        from headprep.pathcheck import check_out
+        check_out(out)
         lm = load_model(checkpoint, device=device)
         av = Avatar.load(avatar, lm) if avatar is not None else training_avatar(lm, scan)
         over = cli_frame(jaw, neck, global_orient, leye, reye, expression)
@@ -279,6 +291,7 @@ def fit_scan_cli(checkpoint: CkptOpt, scan: Annotated[list[str] | None, typer.Op
                  steps: Annotated[int, typer.Option("--steps", help="Adam steps")] = 300,
                  lr: Annotated[float, typer.Option("--lr", help="Adam learning rate")] = 0.02,
                  seed: Annotated[int, typer.Option("--seed", help="seed of the fit's point subsets")] = 0,
+                 root: RootOpt = None,
                  resolution: ResOpt = 256, device: DeviceOpt = "auto", verbose: VerboseOpt = False) -> None:
     """Fit the model's shape / detail / colour codes to unseen scans (their cached sample + fit-flame outputs)."""
     from headprep.console import CONSOLE
@@ -287,14 +300,16 @@ def fit_scan_cli(checkpoint: CkptOpt, scan: Annotated[list[str] | None, typer.Op
     from headprep.train.stage2_config import MeshConfig
     _setup_logging(verbose)
     try:
-        ids = scan_ids_of(scan or [], manifest, split)
+        from headprep.pathcheck import check_out
+        check_out(out)
+        ids = scan_ids_of(scan or [], manifest, split, root)
         lm = load_model(checkpoint, device=device)
         s = FitSettings(steps=steps, lr=lr, seed=seed, mesh=MeshConfig(resolution=resolution))
         for sid in ids:
-            rec = fit_scan(lm, load_scan(cache, sid, lm.flame, config, manifest), s, out / sid)
+            rec = fit_scan(lm, load_scan(cache, sid, lm.flame, config, manifest, root), s, out / sid)
             CONSOLE.print(f"{sid}: occupancy IoU {rec['iou_start']:.3f} -> {rec['iou_end']:.3f}, wrote {out / sid}")
     except HeadprepError as exc:
-        _fail(exc, 2 if exc.code == "E902" else 1)
+        _fail(exc)
 # fmt: on
 
 
@@ -319,6 +334,8 @@ def evaluate_cli(config: ConfigOpt = None, manifest: ManifestOpt = Path("manifes
     try:
         if face_rule not in ("flame_face", "z_half"):
             raise HeadprepError("E902", f"--face-rule {face_rule!r}", "flame_face or z_half")
+        from headprep.pathcheck import check_out
+        check_out(out or cache / "evaluation", option="--out" if out else "--cache (its evaluation/ folder)")
         cfg = load_config(config, set_ or [])
         m = read_manifest(manifest, root)
         rows = select_rows(m, splits=tuple(split) if split else ("train", "val", "test"))
@@ -326,7 +343,7 @@ def evaluate_cli(config: ConfigOpt = None, manifest: ManifestOpt = Path("manifes
         result = evaluate(cfg, m, cache, rows, settings, recon_dir=recon)
         paths = write_tables(result, out or cache / "evaluation")
     except HeadprepError as exc:
-        _fail(exc, 2 if exc.code == "E902" else 1)
+        _fail(exc)
     print_table(CONSOLE, result)
     CONSOLE.print(f"wrote {paths['json']}, {paths['csv']}")
 
@@ -349,13 +366,15 @@ def report_cli(config: ConfigOpt = None, manifest: ManifestOpt = Path("manifest.
     try:
         if images not in ("embed", "copy"):
             raise HeadprepError("E902", f"--images {images!r}", "embed or copy")
+        from headprep.pathcheck import check_out
+        check_out(out, "file")
         cfg = load_config(config, set_ or [])
         m = read_manifest(manifest, root)
         rows = select_rows(m)
         res = build_report(cfg, m, cache, rows, out, runs_dir=runs, eval_json=eval_json, images=images,
                            latest=latest, max_scans=max_scans)
     except HeadprepError as exc:
-        _fail(exc, 2 if exc.code == "E902" else 1)
+        _fail(exc)
     CONSOLE.print(f"wrote {out}: {res['scans']} scans, {res['with_problems']} with problems, {res['images']} pictures")
 # fmt: on
 
@@ -368,14 +387,15 @@ def demo_cli(out: Annotated[Path, typer.Option("--out", help="output folder")] =
              workers: WorkersOpt = 1,
              build_only: Annotated[bool, typer.Option("--build-only", help="only write the data")] = False,
              no_model: Annotated[bool, typer.Option("--no-model", help="stop after the data stages (no training)")] = False,
-             train_steps: Annotated[int, typer.Option("--train-steps", help="stage-1 steps of the tiny model (~400 localise the jaw)")] = 400) -> None:
+             train_steps: Annotated[int, typer.Option("--train-steps", help="stage-1 steps of the tiny model (~400 localise the jaw)")] = 400,
+             overwrite: Annotated[bool, typer.Option("--overwrite", help="write into a non-empty --out headprep's demo did not make")] = False) -> None:
     """Build the demo data (stand-in FLAME scans + truth), run every stage, train a tiny GANHead,
     generate, animate, fit the held-out scan, evaluate and write demo-out/report.html."""
     from headprep.console import CONSOLE
     from headprep.demo_run import run_demo
     try:
         code = run_demo(out, scans, seed, workers or 1, build_only, CONSOLE, model=not no_model,
-                        train_steps=train_steps)
+                        train_steps=train_steps, overwrite=overwrite)
     except HeadprepError as exc:
         _fail(exc)
     raise typer.Exit(code=code)
@@ -390,15 +410,19 @@ def manifest_glob_cli(root: Path, pattern: str,
                       no_hash: Annotated[bool, typer.Option("--no-hash", help="skip sha256")] = False) -> None:
     """One row per file under ROOT matching PATTERN (e.g. '**/*.obj')."""
     from headprep.console import CONSOLE
-    from headprep.manifest import glob_manifest, write_manifest
+    from headprep.manifest import glob_manifest, manifest_root_note, write_manifest
     try:
         if unit not in ("mm", "cm", "m"):
             raise HeadprepError("E902", f"--unit {unit!r}", "mm, cm or m")
+        from headprep.pathcheck import check_out
+        check_out(out, "file")
         m = glob_manifest(root, pattern, unit, not no_hash, up, forward)
         write_manifest(m.rows, out, root)
     except HeadprepError as exc:
         _fail(exc)
     CONSOLE.print(f"wrote {out}: {len(m.rows)} scans")
+    if note := manifest_root_note(out, root):
+        CONSOLE.print(f"note: {note}", highlight=False)
 
 
 @manifest_app.command("faceverse")
@@ -407,8 +431,10 @@ def manifest_faceverse_cli(root: Path,
                            hash_files: Annotated[bool, typer.Option("--hash", help="pin sha256")] = False) -> None:
     """FaceVerse folder (NNN_EE scans) -> manifest; subject 101 (hat) is split 'exclude'."""
     from headprep.console import CONSOLE
-    from headprep.manifest import faceverse_manifest, write_manifest
+    from headprep.manifest import faceverse_manifest, manifest_root_note, write_manifest
     try:
+        from headprep.pathcheck import check_out
+        check_out(out, "file")
         m = faceverse_manifest(root, hash_files)
         write_manifest(m.rows, out, root)
     except HeadprepError as exc:
@@ -416,12 +442,15 @@ def manifest_faceverse_cli(root: Path,
     n_train = sum(r.split == "train" for r in m.rows)
     CONSOLE.print(f"wrote {out}: {len(m.rows)} scans, {n_train} train, {len(m.rows) - n_train} excluded, "
                   f"{len(m.skipped)} files skipped")
+    if note := manifest_root_note(out, root):
+        CONSOLE.print(f"note: {note}", highlight=False)
 
 
 @export_app.command("ganhead")
 def export_ganhead_cli(config: ConfigOpt = None, manifest: ManifestOpt = Path("manifest.csv"),
                        cache: CacheOpt = DEFAULT_CACHE, set_: SetOpt = None, root: RootOpt = None,
-                       out: Annotated[Path, typer.Option("--out", "-o", help="output folder")] = Path("ganhead_data")) -> None:
+                       out: Annotated[Path, typer.Option("--out", "-o", help="output folder")] = Path("ganhead_data"),
+                       overwrite: Annotated[bool, typer.Option("--overwrite", help="write into a non-empty --out headprep did not make")] = False) -> None:
     """Write OUT/<id>/{occupancy.npz, surface.npz, multi_view_256/, <id>_flame.pkl, <id>.obj} + the csv."""
     from headprep.config import load_config
     from headprep.console import CONSOLE
@@ -431,7 +460,8 @@ def export_ganhead_cli(config: ConfigOpt = None, manifest: ManifestOpt = Path("m
     try:
         cfg = load_config(config, set_ or [])
         m = read_manifest(manifest, root)
-        done, failed = export_ganhead(cfg, m, cache, select_rows(m, splits=("train", "val", "test")), out)
+        done, failed = export_ganhead(cfg, m, cache, select_rows(m, splits=("train", "val", "test")), out,
+                                      overwrite=overwrite)
     except HeadprepError as exc:
         _fail(exc)
     CONSOLE.print(f"exported {len(done)} scans to {out}")
@@ -456,6 +486,34 @@ def config_show_cli(config: ConfigOpt = None, set_: SetOpt = None) -> None:
     for k, v, h in describe(cfg):
         t.add_row(k, repr(v), h)
     CONSOLE.print(t)
+
+
+@cache_app.command("verify")
+def cache_verify_cli(cache: CacheOpt = DEFAULT_CACHE,
+                     fix: Annotated[bool, typer.Option("--fix", help="move bad entries aside (.corrupt-*)")] = False) -> None:
+    """Check every entry's files against the sizes and sha256 in its meta.json; exit 1 if any is bad."""
+    from headprep.cache_tools import run_verify
+    from headprep.console import CONSOLE
+    try:
+        code = run_verify(cache, fix, CONSOLE)
+    except HeadprepError as exc:
+        _fail(exc)
+    raise typer.Exit(code=code)
+
+
+@cache_app.command("prune")
+def cache_prune_cli(manifest: Annotated[Path, typer.Option("--manifest", "-m", help="manifest CSV whose keys to keep")],
+                    cache: CacheOpt = DEFAULT_CACHE, config: ConfigOpt = None, set_: SetOpt = None, root: RootOpt = None,
+                    apply: Annotated[bool, typer.Option("--apply", help="remove them (default: dry run, list only)")] = False,
+                    tmp_age: Annotated[float, typer.Option("--tmp-age", help="hours before .tmp-/.trash-/.corrupt- folders go")] = 24.0) -> None:
+    """List (or --apply: remove) entries no key of the manifest + config references, and old leftover folders."""
+    from headprep.cache_tools import run_prune
+    from headprep.console import CONSOLE
+    try:
+        code = run_prune(cache, manifest, config, set_ or [], apply, tmp_age, root, CONSOLE)
+    except HeadprepError as exc:
+        _fail(exc)
+    raise typer.Exit(code=code)
 # fmt: on
 
 

@@ -4,6 +4,11 @@ Unknown keys are an error (E401) that lists the valid ones; ``--set section.key=
 overrides are parsed as JSON with a plain-string fallback (weasel's ``_parse_override``).
 Fields marked ``json_schema_extra={"cache": False}`` (workers, verbosity) do not enter
 cache keys.
+
+Every count and size has an upper bound as well as a lower one (``Field(ge=..., le=...)``):
+a value past it is E402 naming the allowed range, and ``headprep config show`` prints each
+key's range with its help. Seeds are 0 .. 2**32 - 1 (what numpy's and torch's generators
+take everywhere). Config files are UTF-8 TOML (anything else is E402).
 """
 
 import json
@@ -22,12 +27,16 @@ from headprep.stages import sample as _sample
 from headprep.stages import skin_targets as _skin
 from headprep.stages.base import StageConfig
 
+MAX_SEED = 2**32 - 1
+
 
 class RunConfig(StageConfig):
     """Run-wide settings."""
 
-    seed: int = Field(0, description="base seed; each scan and stage derives its own")
-    workers: int = Field(1, description="local worker processes", json_schema_extra={"cache": False})
+    seed: int = Field(0, ge=0, le=MAX_SEED, description="base seed; each scan and stage derives its own")
+    workers: int = Field(
+        1, ge=1, le=1024, description="local worker processes", json_schema_extra={"cache": False}
+    )
     executor: Literal["local", "ray"] = Field("local", json_schema_extra={"cache": False})
 
 
@@ -46,7 +55,7 @@ class FlameConfig(StageConfig):
         description="TF_FLAME 68-point static embedding or DECA landmark_embedding.npy",
     )
     masks_file: str = Field("FLAME_masks.pkl", description="region masks (optional but recommended)")
-    standin_seed: int = Field(0, description="seed of the stand-in model")
+    standin_seed: int = Field(0, ge=0, le=MAX_SEED, description="seed of the stand-in model")
 
     def resolved_dir(self) -> Path | None:
         d = self.dir or os.environ.get("HEADPREP_FLAME_DIR")
@@ -105,10 +114,20 @@ def load_toml_config(
     data: dict = {}
     if path is not None:
         path = Path(path)
-        if not path.is_file():
-            raise ConfigError("E402", f"{what} file {path} not found", hint)
         try:
-            data = tomllib.loads(path.read_text())
+            raw = path.read_bytes()
+        except (FileNotFoundError, IsADirectoryError, NotADirectoryError) as exc:
+            raise ConfigError("E402", f"{what} file {path} not found", hint) from exc
+        except OSError as exc:
+            raise ConfigError("E402", f"{what} file {path}: cannot read it ({exc.strerror})", hint) from exc
+        try:
+            data = tomllib.loads(raw.decode("utf-8"))
+        except UnicodeDecodeError as exc:
+            raise ConfigError(
+                "E402",
+                f"{what} file {path} is not UTF-8 text (byte 0x{raw[exc.start]:02x} at offset {exc.start})",
+                "save it as UTF-8 (TOML files are UTF-8)",
+            ) from exc
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError("E402", f"{what} file {path}: {exc}", "fix the TOML syntax") from exc
     for text in overrides:
@@ -130,8 +149,47 @@ def load_toml_config(
                 f"unknown {what} key(s): {', '.join(unknown)} (in {path or '--set'})",
                 f"valid keys: {valid}",
             ) from exc
-        msgs = "; ".join(f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in exc.errors())
+        msgs = "; ".join(_error_text(model_cls, e) for e in exc.errors())
         raise ConfigError("E402", f"bad {what} value(s): {msgs}", "see 'headprep config show'") from exc
+
+
+def _field_info(model_cls, loc):
+    """The pydantic FieldInfo a validation error's location points at (for an item of a
+    tuple field, the tuple field), or None."""
+    finfo = None
+    for part in loc:
+        fields = getattr(model_cls, "model_fields", None)
+        if not isinstance(part, str) or not fields or part not in fields:
+            break
+        finfo = fields[part]
+        model_cls = finfo.annotation
+    return finfo
+
+
+def value_range(finfo) -> str:
+    """A field's allowed range from its bounds: ``"64 to 4096"``, ``"> 0"``, ``"1 to 64 items"``
+    ('' without bounds)."""
+    b = {}
+    for m in finfo.metadata:
+        for attr in ("ge", "gt", "le", "lt", "min_length", "max_length"):
+            if getattr(m, attr, None) is not None:
+                b[attr] = getattr(m, attr)
+    if "min_length" in b or "max_length" in b:
+        lo, hi = b.get("min_length", 0), b.get("max_length")
+        return f"{lo} to {hi} items" if hi is not None else f"at least {lo} items"
+    lo = f">= {b['ge']}" if "ge" in b else f"> {b['gt']}" if "gt" in b else ""
+    hi = f"<= {b['le']}" if "le" in b else f"< {b['lt']}" if "lt" in b else ""
+    if "ge" in b and "le" in b:
+        return f"{b['ge']} to {b['le']}"
+    return " and ".join(x for x in (lo, hi) if x)
+
+
+def _error_text(model_cls, e: dict) -> str:
+    loc = ".".join(str(p) for p in e["loc"])
+    finfo = _field_info(model_cls, e["loc"])
+    rng = value_range(finfo) if finfo is not None else ""
+    got = f" (got {e['input']!r})" if "input" in e and not isinstance(e["input"], dict | list) else ""
+    return f"{loc}: {e['msg']}{got}" + (f"; allowed: {rng}" if rng else "")
 
 
 def load_config(
@@ -149,5 +207,7 @@ def describe(cfg: StageConfig, prefix: str = "") -> list[tuple[str, object, str]
         if isinstance(value, StageConfig):
             rows += describe(value, f"{prefix}{name}.")
         else:
-            rows.append((prefix + name, value, finfo.description or ""))
+            rng = value_range(finfo)
+            text = finfo.description or ""
+            rows.append((prefix + name, value, f"{text} [{rng}]" if rng else text))
     return rows

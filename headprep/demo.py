@@ -187,19 +187,48 @@ def write_textured_obj(
         (path.parent / name).write_bytes(data)
 
 
-def build_demo(out: Path, n_scans: int = 6, seed: int = 0, standin_seed: int = 0) -> Path:
+# What ``headprep demo`` writes at the top of its folder (demo_run adds cache, runs, reports).
+DEMO_ENTRIES = frozenset(
+    {"manifest.csv", "scans", "ground_truth", "cache", "runs", "fit_scan", "report.txt", "report.html"}
+)
+
+
+def _made_by_earlier_demo(out: Path) -> bool:
+    """A demo folder from a headprep version without the ``.headprep-out`` marker: only
+    demo entries at the top, and a manifest whose every row is tagged ``demo``."""
+    import csv
+
+    if not all(p.name in DEMO_ENTRIES for p in out.iterdir()):
+        return False
+    try:
+        with open(out / "manifest.csv", newline="") as fh:
+            rows = list(csv.DictReader(line for line in fh if not line.startswith("#")))
+    except (OSError, csv.Error, UnicodeDecodeError):
+        return False
+    return bool(rows) and all(r.get("tags") == "demo" for r in rows)
+
+
+def build_demo(
+    out: Path, n_scans: int = 6, seed: int = 0, standin_seed: int = 0, *, overwrite: bool = False
+) -> Path:
     """Build the demo data set under ``out`` (see the module docstring for the layout).
 
     Args:
-        out: output folder (created; existing demo files are overwritten).
+        out: output folder: new, empty, or made by an earlier demo (its demo files are
+            overwritten); any other non-empty folder is refused (E905) unless ``overwrite``
+            (:func:`headprep.out_folder.claim`; a path that is a file: E906).
         n_scans: number of scans; scan i is the same for any n_scans > i.
         seed: seed of the scans (identity, expression, pose, offset, noise, holes).
         standin_seed: seed of the stand-in model's bases.
+        overwrite: write into a folder headprep's demo did not make.
 
     Returns:
         Path of ``out/manifest.csv``.
     """
+    from headprep.out_folder import claim
+
     out = Path(out)
+    claim(out, "demo", overwrite=overwrite, legacy=_made_by_earlier_demo)
     model = make_standin(standin_seed)
     # Where the photo's landmarks are painted: calibrated so that dlib, on a frontal render
     # of the neutral head, finds the true landmarks (headprep.demo_calibrate).

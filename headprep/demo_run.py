@@ -36,17 +36,19 @@ def run_demo(
     stage2_steps: int = 100,
     resolution: int = 256,
     fit_steps: int = 300,
+    overwrite: bool = False,
 ) -> int:
     """Build the demo data, run every stage, then (``model``) the GANHead half: stage-1 and
     stage-2 training (tiny config), generate, animate, fit-scan on the held-out scan,
     evaluate and the HTML report. ``resolution`` (marching-cubes cells per axis of generate,
     animate and fit-scan) and ``fit_steps`` (fit-scan Adam steps) shorten it for tests.
+    ``out`` must be new, empty or an earlier demo's folder unless ``overwrite`` (E905).
     Returns the exit code."""
     from headprep.demo import build_demo
 
     out = Path(out)
     console.rule("demo data")
-    build_demo(out, n_scans=n_scans, seed=seed)
+    build_demo(out, n_scans=n_scans, seed=seed, overwrite=overwrite)
     _hold_out_last(out / "manifest.csv")
     console.print(
         f"wrote {n_scans} scans, manifest and ground truth to {out} (the last scan is split 'test')"

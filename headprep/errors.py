@@ -10,18 +10,23 @@ Code table (keep in sync with README.md):
 
 ==== =====================================================================
 E101 scan file missing                 E102 scan file empty
-E103 mesh file unreadable / truncated  E104 non-finite vertex coordinates
+E103 mesh file unreadable / truncated  E104 non-finite (or > 1e6 m) coordinates
 E105 face indexes past the vertex list E106 no face with non-zero area
 E107 texture unreadable (warning path) E108 unsupported mesh format
-E111 manifest path escapes the dataset root
+E111 manifest path escapes the dataset root (or #root= widens it)
 E112 manifest malformed                E113 manifest sha256 mismatch
 E201 upstream artifact missing         E202 cache artifact corrupt
+E203 cache folder unusable (a file, a name too long, not writable)
 E301 output contract violated
 E401 unknown config key                E402 bad config value / --set
 E501 FLAME file missing                E502 pickle refused (unsafe global)
 E503 FLAME file malformed
 E6xx stage-specific (see each stage module's docstring)
+E696 no space left on device           E697 out of memory
+E698 worker process died               E699 unexpected exception (a bug)
 E901 stage not built yet               E902 bad command-line usage
+E905 --out not made by this command    E906 --out not a usable folder
+(the CLI exits 2 for E4xx, E901 and E902, 1 for every other code)
 ==== =====================================================================
 """
 

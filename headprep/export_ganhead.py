@@ -9,6 +9,9 @@ Layout written by :func:`export_scan` and :func:`write_csv` (reference/ganhead.m
     <out_dir>/<scan_id>/<scan_id>_flame.pkl    dict(scale, transl, pose, betas) of numpy arrays
     <out_dir>/faceverse.csv                    id,dataset (row order = latent-code index)
 
+(``headprep export ganhead`` builds each ``<scan_id>/`` in a temporary sibling and renames it
+into place, then writes the csv: :mod:`headprep.export_run`.)
+
 **Frame of every exported array: the "GANHead frame of the pkl"**, i.e. where the
 reference ``preprocess.py`` puts the scan given this pkl: ``x = 6 / scale (scan'' - transl)
 + (0, 0, t)`` = FLAME6 of the pkl's ``pose`` / ``betas`` with unit scale and zero
@@ -281,11 +284,15 @@ def export_scan(
 
 def write_csv(out_dir, scan_ids, dataset: str = "faceverse", name: str = "faceverse.csv") -> Path:
     """GANHead's data list: header ``id,dataset``, one row per scan in the given order (the
-    row index is the scan's latent-code index)."""
+    row index is the scan's latent-code index). Written to a temporary sibling and renamed
+    over ``name`` (``os.replace``): a reader sees the old list or the new one, never half."""
+    from headprep.out_folder import write_text_atomic
+
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    writer.writerow(["id", "dataset"])
+    for sid in scan_ids:
+        writer.writerow([sid, dataset])
     path = Path(out_dir) / name
-    with open(path, "w", encoding="utf-8", newline="") as fh:
-        writer = csv.writer(fh, lineterminator="\n")
-        writer.writerow(["id", "dataset"])
-        for sid in scan_ids:
-            writer.writerow([sid, dataset])
+    write_text_atomic(path, buf.getvalue())
     return path

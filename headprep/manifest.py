@@ -1,8 +1,16 @@
 """Dataset manifests (``data_manifests/README.md`` documents the CSV schema).
 
-A manifest is a CSV with one row per scan. Paths are relative to the dataset root, which
-is the manifest's folder unless ``--root`` says otherwise; a path that leaves the root
-(``..``, absolute, or a symlink pointing out) is refused with E111.
+A manifest is a CSV with one row per scan. Paths are relative to the dataset root; a path
+that leaves the root (``..``, absolute, or a symlink pointing out) is refused with E111.
+
+The root is ``--root`` when given, else the manifest's folder. A ``#root=PATH`` first line
+may only *narrow* it (PATH must lie inside that root; it then becomes the root): a
+manifest can never widen what it reads (E111 with the next step).
+
+Scan ids name cache and export folders, so they are checked when the manifest is read
+(E112): letters, digits, ``_``, ``-``, ``.``; not starting with ``.`` (so never ``.`` or
+``..``); at most :data:`SCAN_ID_MAX` characters. The adapters (``glob``, ``faceverse``)
+only generate ids that pass (:func:`safe_scan_id`).
 """
 
 from __future__ import annotations
@@ -30,6 +38,9 @@ COLUMNS = (
     "forward",
 )
 REQUIRED = ("scan_id", "mesh")
+SCAN_ID_MAX = 120  # characters; with the key folders, cache paths stay far below NAME_MAX / PATH_MAX
+_ID_CHARS = re.compile(r"[A-Za-z0-9_.\-]+")
+_SHA256 = re.compile(r"[0-9a-f]{64}")
 AXES = {f"{s}{a}" for s in "+-" for a in "xyz"}
 FACEVERSE_EXCLUDED_SUBJECTS = ("101",)  # wears a hat; GANHead trains on 2,289 of 2,310 scans
 
@@ -43,7 +54,7 @@ class ScanRow:
         subject / expression: dataset labels (FaceVerse ``NNN_EE``).
         mesh / texture: paths relative to the dataset root ('' = from the MTL).
         unit: mm, cm or m.  split: train / val / test / exclude.
-        sha256: of the mesh file ('' = not pinned).  tags: ';'-separated.
+        sha256: of the mesh file ('' = not pinned; checked with the key, E113).  tags: ';'-separated.
         up / forward: scan axes such as +y / +z ('' = unknown; landmarks probes them).
     """
 
@@ -78,6 +89,50 @@ class Manifest:
         return sorted(self.rows, key=lambda r: r.scan_id)
 
 
+def scan_id_problem(sid: str) -> str | None:
+    """Why ``sid`` cannot be a scan id (None when it can)."""
+    if not sid:
+        return "is empty"
+    if len(sid) > SCAN_ID_MAX:
+        return f"is {len(sid)} characters long (at most {SCAN_ID_MAX})"
+    if not _ID_CHARS.fullmatch(sid):
+        return "has characters other than letters, digits, '_', '-' and '.'"
+    if sid.startswith("."):
+        return "starts with '.' ('.', '..' and hidden names would leave or hide its folders)"
+    return None
+
+
+def check_scan_id(sid: str, where: str = "") -> None:
+    """E112 unless ``sid`` is a valid scan id (see the module docstring)."""
+    problem = scan_id_problem(sid)
+    if problem:
+        raise InputError(
+            "E112",
+            f"{where + ': ' if where else ''}scan_id {sid[:160]!r} {problem}",
+            f"use at most {SCAN_ID_MAX} letters, digits, '_', '-', '.', not starting with '.'",
+        )
+
+
+def safe_scan_id(text: str) -> str:
+    """A valid scan id made from ``text`` (a relative path or a file stem): other characters
+    become ``_``, a leading ``.`` becomes ``_``, and a name longer than :data:`SCAN_ID_MAX`
+    keeps its start plus 16 hex digits of the sha256 of ``text`` (so it stays unique)."""
+    sid = re.sub(r"[^A-Za-z0-9_.\-]", "_", text) or "_"
+    if sid.startswith("."):
+        sid = "_" + sid[1:]
+    if len(sid) > SCAN_ID_MAX:
+        sid = sid[: SCAN_ID_MAX - 17] + "-" + hashlib.sha256(text.encode()).hexdigest()[:16]
+    return sid
+
+
+def _inside(path: Path, root: Path) -> bool:
+    try:
+        path.resolve().relative_to(root.resolve())
+    except (ValueError, OSError):
+        return False
+    return True
+
+
 def resolve_inside(root: Path, rel: str, scan_id: str) -> Path:
     p = Path(rel)
     hint = "manifest paths must be relative to the dataset root and stay inside it"
@@ -96,16 +151,28 @@ def resolve_inside(root: Path, rel: str, scan_id: str) -> Path:
 
 
 def read_manifest(path: str | Path, root: str | Path | None = None) -> Manifest:
-    """Read and validate a manifest CSV (E112 on malformed rows)."""
+    """Read and validate a manifest CSV (E112 on malformed rows or bad scan ids, E111 when a
+    ``#root=`` line would widen the root: see the module docstring)."""
     path = Path(path)
-    if not path.is_file():
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:  # missing, a folder, unreadable, a name too long, ...
         raise InputError(
             "E112",
-            f"manifest {path} not found",
+            f"manifest {path} "
+            + ("not found" if isinstance(exc, FileNotFoundError) else f"unreadable ({exc.strerror})"),
             "build one with 'headprep manifest glob ROOT PATTERN --out FILE.csv'",
-        )
+        ) from exc
+    try:
+        raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise InputError(
+            "E112",
+            f"manifest {path} is not UTF-8 text (byte 0x{raw[exc.start]:02x} at offset {exc.start})",
+            "save the CSV as UTF-8",
+        ) from exc
     declared_root = None
-    with open(path, newline="") as fh:
+    with open(path, newline="", encoding="utf-8") as fh:
         first = fh.readline()
         if first.startswith("#root="):
             declared_root = Path(first[len("#root=") :].strip())
@@ -128,15 +195,10 @@ def read_manifest(path: str | Path, root: str | Path | None = None) -> Manifest:
                 "E112", f"manifest {path}: unknown column(s) {unknown}", f"columns: {', '.join(COLUMNS)}"
             )
         rows, seen = [], set()
-        for i, rec in enumerate(reader, start=2):
+        for i, rec in enumerate(reader, start=3 if declared_root is not None else 2):
             rec = {k: (v or "").strip() for k, v in rec.items() if k}
             sid = rec.get("scan_id", "")
-            if not sid or not re.fullmatch(r"[A-Za-z0-9_.\-]+", sid):
-                raise InputError(
-                    "E112",
-                    f"manifest {path} line {i}: bad scan_id {sid!r}",
-                    "use letters, digits, '_', '-', '.'",
-                )
+            check_scan_id(sid, f"manifest {path} line {i}")
             if sid in seen:
                 raise InputError("E112", f"manifest {path} line {i}: duplicate scan_id {sid!r}", "")
             seen.add(sid)
@@ -152,8 +214,45 @@ def read_manifest(path: str | Path, root: str | Path | None = None) -> Manifest:
                         f"manifest {path} line {i}: scan {sid!r} {ax}={rec[ax]!r}",
                         "axes are +x, -x, +y, -y, +z, -z",
                     )
+            if rec.get("sha256"):
+                rec["sha256"] = rec["sha256"].lower()
+                if not _SHA256.fullmatch(rec["sha256"]):
+                    raise InputError(
+                        "E112",
+                        f"manifest {path} line {i}: scan {sid!r} sha256 {rec['sha256']!r} is not 64 hex "
+                        "digits",
+                        "leave the cell empty or put the mesh file's sha256 (sha256sum FILE)",
+                    )
             rows.append(ScanRow(**{k: rec[k] for k in COLUMNS if k in rec and rec[k] != ""} | {"unit": unit}))
-    return Manifest(rows, Path(root) if root else (declared_root or path.parent), path)
+    return Manifest(rows, _dataset_root(path, root, declared_root), path)
+
+
+def _dataset_root(path: Path, root: str | Path | None, declared: Path | None) -> Path:
+    """``--root`` (or the manifest's folder), narrowed by the ``#root=`` line if it has one."""
+    limit = Path(root) if root else path.parent
+    if declared is None:
+        return limit
+    if not _inside(declared, limit):
+        what = f"--root {limit}" if root else f"the manifest's folder {limit}"
+        raise InputError(
+            "E111",
+            f"manifest {path}: its '#root={declared}' line points outside {what}",
+            f"a manifest may only narrow its dataset root: pass --root {declared} on the command "
+            "line to read that folder" + ("" if root else ", or move the manifest into that folder"),
+        )
+    return declared
+
+
+def manifest_root_note(out: str | Path, root: str | Path) -> str:
+    """What to tell the user after writing a manifest for ``root`` at ``out``: '' when its
+    ``#root=`` line works without --root (the root lies inside the manifest's folder)."""
+    out, root = Path(out), Path(root)
+    if _inside(root, out.parent):
+        return ""
+    return (
+        f"{out} lies outside the dataset root {root.resolve()}: pass --root {root.resolve()} "
+        "to the commands that read it (a manifest may only narrow its root, never widen it)"
+    )
 
 
 def write_manifest(rows: list[ScanRow], out: str | Path, root: str | Path | None = None) -> Path:
@@ -182,14 +281,18 @@ def _sha(path: Path) -> str:
 def glob_manifest(
     root: str | Path, pattern: str, unit: str = "m", hash_files: bool = True, up: str = "", forward: str = ""
 ) -> Manifest:
-    """One row per file matching ``pattern`` under ``root`` (scan_id = relative path stem)."""
+    """One row per file matching ``pattern`` under ``root`` (scan_id = the relative path
+    without suffix, '/' as '__', made safe by :func:`safe_scan_id`)."""
     root = Path(root)
-    rows = []
+    rows, seen = [], set()
     for p in sorted(root.glob(pattern)):
         if not p.is_file():
             continue
         rel = p.relative_to(root)
-        sid = re.sub(r"[^A-Za-z0-9_.\-]", "_", str(rel.with_suffix("")).replace("/", "__"))
+        sid = safe_scan_id(str(rel.with_suffix("")).replace("/", "__"))
+        if sid in seen:  # two paths that sanitise alike: the later one gets its path's hash
+            sid = sid[: SCAN_ID_MAX - 17] + "-" + hashlib.sha256(str(rel).encode()).hexdigest()[:16]
+        seen.add(sid)
         resolve_inside(root, str(rel), sid)
         rows.append(
             ScanRow(
@@ -212,7 +315,7 @@ def faceverse_manifest(root: str | Path, hash_files: bool = False) -> Manifest:
     fit-flame's similarity step estimates the scale and landmarks probes the orientation.
     """
     root = Path(root)
-    rows, skipped = [], []
+    rows, skipped, listed = [], [], {}
     candidates = sorted(set(root.glob("*/*.obj")) | set(root.glob("*.obj")))
     for p in candidates:
         m = re.fullmatch(r"(\d{3})_(\d{2})", p.stem)
@@ -221,6 +324,10 @@ def faceverse_manifest(root: str | Path, hash_files: bool = False) -> Manifest:
             continue
         subject, expr = m.groups()
         rel = p.relative_to(root)
+        if p.stem in listed:  # both layouts hold this scan
+            skipped.append((str(rel), f"scan {p.stem} already listed as {listed[p.stem]}"))
+            continue
+        listed[p.stem] = str(rel)
         tex = next((t for t in (p.with_suffix(".jpg"), p.with_suffix(".png")) if t.is_file()), None)
         split = "exclude" if subject in FACEVERSE_EXCLUDED_SUBJECTS else "train"
         tags = "faceverse;hat" if split == "exclude" else "faceverse"

@@ -8,6 +8,7 @@ cache: this module loads their inputs, calls ``run`` and commits the ``Output`` 
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import logging
 import os
@@ -20,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from headprep.artifacts import write_json
-from headprep.cache import Cache, stage_key
+from headprep.cache import META, Cache, load_output, stage_key
 from headprep.config import PipelineConfig
 from headprep.errors import CacheError, HeadprepError
 from headprep.executors import Died
@@ -61,22 +62,14 @@ class StageSummary:
 # ---------------------------------------------------------------------------- keys
 
 
-@lru_cache(maxsize=4096)
-def _scan_hash(mesh: str, texture: str, mtime_ns: int, size: int) -> str:
-    return scan_content_hash(Path(mesh), Path(texture) if texture else None)
-
-
 def scan_hash(row: ScanRow, root: Path) -> str:
+    """The raw scan's content hash: the mesh and every file its load reads (MTL, textures,
+    the manifest's texture), by name and content, never a file outside ``root``; E101 when
+    the mesh is missing, E113 when the row's ``sha256`` differs. Memoised in
+    :func:`headprep.scan.scan_inputs` while the files' stats are unchanged."""
     mesh = resolve_inside(root, row.mesh, row.scan_id)
     tex = resolve_inside(root, row.texture, row.scan_id) if row.texture else None
-    if not mesh.is_file():
-        from headprep.errors import InputError
-
-        raise InputError(
-            "E101", f"scan {row.scan_id!r}: mesh file not found ({mesh})", "fix the manifest's mesh path"
-        )
-    st = mesh.stat()
-    return _scan_hash(str(mesh), str(tex) if tex and tex.is_file() else "", st.st_mtime_ns, st.st_size)
+    return scan_content_hash(mesh, tex, allowed_root=root, expected_sha256=row.sha256, scan_id=row.scan_id)
 
 
 @lru_cache(maxsize=16)
@@ -106,7 +99,8 @@ def stage_keys(stage: str, row: ScanRow, cfg: PipelineConfig, root: Path) -> dic
                 "files": _flame_hash(cfg.flame.model_dump_json()),
             }
         section = getattr(cfg, spec.config_key)
-        k = stage_key(name, spec.version, {"stage": section.semantic_dict(), "seed": cfg.run.seed}, inputs)
+        seed = {"base": cfg.run.seed, "per_scan": "content"}  # see scan_seed
+        k = stage_key(name, spec.version, {"stage": section.semantic_dict(), "seed": seed}, inputs)
         keys[name] = k
         return k
 
@@ -114,8 +108,11 @@ def stage_keys(stage: str, row: ScanRow, cfg: PipelineConfig, root: Path) -> dic
     return keys
 
 
-def scan_seed(base: int, scan_id: str, stage: str) -> np.random.Generator:
-    digest = hashlib.sha256(f"{scan_id}\0{stage}".encode()).digest()
+def scan_seed(base: int, scan_content: str, stage: str) -> np.random.Generator:
+    """The random stream of one stage on one scan, from the run's seed and the scan's
+    *content* hash (never its id): the same mesh under two ids gets the same samples and the
+    same fit, and everything the stream depends on is in the stage key."""
+    digest = hashlib.sha256(f"{scan_content}\0{stage}".encode()).digest()
     return np.random.default_rng([base, int.from_bytes(digest[:8], "little")])
 
 
@@ -144,7 +141,7 @@ def execute_chain(task: ChainTask) -> list[TaskResult]:
     raises for per-scan errors.
     """
     cfg = PipelineConfig.model_validate_json(task.config_json)
-    cache = Cache(task.cache_root)
+    cache = Cache(task.cache_root, log_corrupt=False)  # E202s go into the results' warnings
     root = Path(task.dataset_root)
     loaded: list = []  # the parsed scan, once loaded (read-only arrays: stages share it)
 
@@ -156,6 +153,7 @@ def execute_chain(task: ChainTask) -> list[TaskResult]:
     results = []
     for stage in task.stages:
         res = _execute_stage(stage, task.row, cfg, cache, root, task.force, scan_once)
+        res.warnings = [bad.warning() for bad in cache.take_corrupt()] + res.warnings
         results.append(res)
         if res.status == "failed":
             break
@@ -193,17 +191,19 @@ def _execute_stage(
                     f"no {up!r} output for scan {sid!r} (key {keys[up][:16]})",
                     f"run 'headprep {up}' or 'headprep run --until {stage}'",
                 )
-            inputs[up] = get_spec(up).output_cls.load(entry.path)
+            inputs[up] = load_output(entry, get_spec(up).output_cls)
         scan = scan_once()
         flame = _flame(cfg.flame.model_dump_json()) if spec.needs_flame else None
         section = getattr(cfg, spec.config_key)
-        out = spec.run(section, inputs, scan, rng=scan_seed(cfg.run.seed, sid, stage), flame=flame)
+        rng = scan_seed(cfg.run.seed, scan_hash(row, root), stage)
+        out = spec.run(section, inputs, scan, rng=rng, flame=flame)
         meta = {
             "inputs": {u: keys[u] for u in spec.upstream},
             "stage_version": spec.version,
             "warnings": list(scan.warnings),
+            "computed_on": compute_platform(),
         }
-        cache.write(stage, sid, key, out.save, meta)
+        cache.write(stage, sid, key, out.save, meta, replace=force)  # --force: the fresh result replaces
         cache.clear_failure(stage, sid)
         return TaskResult(stage, sid, "computed", key, time.perf_counter() - t0, warnings=list(scan.warnings))
     except HeadprepError as exc:
@@ -214,19 +214,72 @@ def _execute_stage(
             "message": f"scan {sid!r}: out of memory in {stage}",
             "hint": "run with fewer --workers or decimate the scan",
         }
+    except OSError as exc:
+        err = _os_error(exc, sid, stage, cache.root, root, cache.entry_dir(stage, sid, key) if key else None)
+        if err is None:  # not a file-system condition we can name: treat it as unexpected
+            LOG.debug("unexpected failure", exc_info=True)
+            err = _unexpected(exc, sid, stage)
     except Exception as exc:  # a bug or a library failure: keep the batch going
         LOG.debug("unexpected failure", exc_info=True)
-        err = {
-            "code": "E699",
-            "message": f"scan {sid!r}: unexpected {type(exc).__name__} in {stage}: {exc}",
-            "hint": "rerun with -V for the traceback and report it",
-            "traceback": traceback.format_exc(limit=8),
-        }
+        err = _unexpected(exc, sid, stage)
     try:
         cache.record_failure(stage, sid, key, err)
     except OSError:
         pass
     return TaskResult(stage, sid, "failed", key, time.perf_counter() - t0, error=err)
+
+
+def _unexpected(exc: Exception, sid: str, stage: str) -> dict:
+    return {
+        "code": "E699",
+        "message": f"scan {sid!r}: unexpected {type(exc).__name__} in {stage}: {exc}",
+        "hint": "rerun with -V for the traceback and report it",
+        "traceback": traceback.format_exc(limit=8),
+    }
+
+
+_NO_SPACE = (errno.ENOSPC, errno.EDQUOT)
+_NO_WRITE = (errno.EROFS, errno.EACCES, errno.EPERM)
+
+
+def _os_error(
+    exc: OSError, sid: str, stage: str, cache_root: Path, data_root: Path, target: Path | None = None
+) -> dict | None:
+    """The coded error of a file-system failure in a stage, or None for any other OSError:
+    E696 no space left (or quota), E203 the cache cannot be written (read-only, permission,
+    a name too long), E103 a file of the dataset cannot be read (permission, a name too
+    long, ...). ``target``: the entry being written, named when the error names no file
+    (a write(2) that fails with ENOSPC does not)."""
+    paths = [p for p in (exc.filename, exc.filename2) if p is not None]
+    where = os.fspath(paths[0]) if paths else str(target or cache_root)
+    in_cache = any(_under(p, cache_root) for p in paths)
+    if exc.errno in _NO_SPACE:
+        what = "no space left on device" if exc.errno == errno.ENOSPC else "disk quota exceeded"
+        return {
+            "code": "E696",
+            "message": f"scan {sid!r}, stage {stage}: {what} writing {where}",
+            "hint": "free disk space (or point --cache at a bigger disk) and rerun: what finished is cached",
+        }
+    if in_cache and exc.errno in (*_NO_WRITE, errno.ENAMETOOLONG):
+        return {
+            "code": "E203",
+            "message": f"scan {sid!r}, stage {stage}: cannot write to the cache: {exc.strerror}: {where}",
+            "hint": "make the cache folder writable (or pass another --cache) and rerun",
+        }
+    if paths and any(_under(p, data_root) for p in paths):
+        return {
+            "code": "E103",
+            "message": f"scan {sid!r}: cannot read {where}: {exc.strerror}",
+            "hint": "check the file and the manifest's path (names: at most 255 bytes)",
+        }
+    return None
+
+
+def _under(path, root: Path) -> bool:
+    try:
+        return Path(os.path.abspath(path)).is_relative_to(os.path.abspath(root))
+    except (TypeError, ValueError):
+        return False
 
 
 def _load_row(row: ScanRow, root: Path):
@@ -241,6 +294,26 @@ def _load_row(row: ScanRow, root: Path):
         forward=row.forward or None,
         allowed_root=root,
     )
+
+
+@lru_cache(maxsize=1)
+def compute_platform() -> dict:
+    """What an artifact's float bytes depend on beyond its key: the CPU kernels torch and
+    numpy dispatch to and the library versions. Bytes are identical for one key on machines
+    that agree on all of these; across CPU kinds (e.g. AVX2 vs AVX-512 vs
+    ``ATEN_CPU_CAPABILITY=default``) fit and sample results agree within the tolerance
+    measured in benchmarks/RESULTS.md ("Across CPU kinds"), not byte for byte. Recorded in
+    each entry's meta.json, not in the key, so a shared cache stays shared."""
+    import platform
+
+    import torch
+
+    return {
+        "machine": platform.machine(),
+        "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+        "torch": torch.__version__,
+        "numpy": np.__version__,
+    }
 
 
 @lru_cache(maxsize=4)
@@ -290,6 +363,7 @@ def run_pipeline(
     executor or the order in which chains finish.
     """
     t0 = time.perf_counter()
+    started = time.time()  # wall clock, compared with cache entries' mtimes (_died_chain)
     cfg_json = cfg.model_dump_json()
     summaries = {s: StageSummary(s) for s in stages}
     chains = [ChainTask(tuple(stages), r, cfg_json, str(cache_root), str(manifest.root), force) for r in rows]
@@ -301,7 +375,7 @@ def run_pipeline(
                 summaries[s].not_run.append(chain.row.scan_id)
             continue
         if isinstance(got, Died):
-            got = _died_chain(chain, cfg, got.message)
+            got = _died_chain(chain, cfg, got.message, started)
         failed = False
         for res in got:
             summ = summaries[res.stage]
@@ -329,13 +403,28 @@ def run_pipeline(
     for s in out:
         if on_stage:
             on_stage(s)
-    write_summary(cache_root, out, cfg)
+    try:
+        write_summary(cache_root, out, cfg)
+    except OSError as exc:  # a read-only cache can still serve a fully cached run
+        LOG.warning(
+            "run summary not written (%s: %s); the results above are complete, only "
+            "'%s/runs/' misses this run",
+            exc.strerror or type(exc).__name__,
+            exc.filename or cache_root,
+            cache_root,
+        )
     return out
 
 
-def _died_chain(chain: ChainTask, cfg: PipelineConfig, message: str) -> list[TaskResult]:
+def _died_chain(chain: ChainTask, cfg: PipelineConfig, message: str, started: float) -> list[TaskResult]:
     """Results of a chain whose worker died: the stages found in the cache, then a failure
-    (E698) at the first stage that is not."""
+    (E698) at the first stage that is not.
+
+    The worker's own results are lost with it, so a stage found in the cache counts as
+    "cached" when its entry was committed before this run started (``started``, wall clock)
+    and as "computed" when it was committed since: by the dead worker, as far as this
+    process can tell (a concurrent run on the same cache could have written it too).
+    """
     cache = Cache(chain.cache_root)
     root = Path(chain.dataset_root)
     sid = chain.row.scan_id
@@ -343,10 +432,15 @@ def _died_chain(chain: ChainTask, cfg: PipelineConfig, message: str) -> list[Tas
     for stage in chain.stages:
         try:
             key = stage_keys(stage, chain.row, cfg, root)[stage]
-        except HeadprepError:
+        except (HeadprepError, OSError):
             key = ""
-        if key and cache.lookup(stage, sid, key) is not None:
-            out.append(TaskResult(stage, sid, "computed", key))
+        entry = cache.lookup(stage, sid, key) if key else None
+        if entry is not None:
+            try:
+                before = (entry.path / META).stat().st_mtime < started
+            except OSError:
+                before = False
+            out.append(TaskResult(stage, sid, "cached" if before else "computed", key))
             continue
         err = {
             "code": "E698",
@@ -363,7 +457,13 @@ def write_summary(cache_root: Path, summaries: list[StageSummary], cfg: Pipeline
     d.mkdir(parents=True, exist_ok=True)
     stamp = time.strftime("%Y%m%d-%H%M%S") + f"-{os.getpid()}"
     path = d / f"{stamp}.json"
-    write_json(path, {"config": cfg.name, "stages": [asdict(s) for s in summaries]})
+    tmp = d / f".{stamp}.json.tmp"  # renamed into place: a full disk leaves no truncated summary
+    try:
+        write_json(tmp, {"config": cfg.name, "stages": [asdict(s) for s in summaries]})
+        os.replace(tmp, path)
+    finally:
+        if os.path.lexists(tmp):
+            tmp.unlink()
     return path
 
 
@@ -379,9 +479,9 @@ def scan_status(
     for r in rows:
         try:
             keys = stage_keys(stages[-1], r, cfg, manifest.root) if stages else {}
-        except HeadprepError as exc:
+        except (HeadprepError, OSError) as exc:  # OSError: a scan file that cannot be read
             for s in stages:
-                out[s][r.scan_id] = f"error:{exc.code}"
+                out[s][r.scan_id] = f"error:{getattr(exc, 'code', 'E103')}"
             continue
         for s in stages:
             k = keys.get(s)

@@ -48,7 +48,7 @@ from typing import Literal
 
 import numpy as np
 
-from headprep.artifacts import load_npz, read_json
+from headprep.artifacts import load_npz
 from headprep.cache import Cache, Entry
 from headprep.errors import HeadprepError, StageError
 from headprep.geometry.frames import apply
@@ -105,23 +105,9 @@ class EvalResult:
 
 
 def latest_entry(cache: Cache, stage: str, scan_id: str) -> Entry | None:
-    """The most recently written committed output of a stage for a scan (any key)."""
-    d = cache.scan_dir(stage, scan_id)
-    best: tuple[float, Entry] | None = None
-    if not d.is_dir():
-        return None
-    for sub in d.iterdir():
-        meta_path = sub / "meta.json"
-        if sub.name.startswith(".") or not meta_path.is_file():
-            continue
-        try:
-            meta = read_json(meta_path)
-        except (OSError, ValueError):
-            continue
-        mtime = meta_path.stat().st_mtime
-        if meta.get("status") == "ok" and (best is None or mtime > best[0]):
-            best = (mtime, Entry(stage, scan_id, meta["key"], sub))
-    return best[1] if best else None
+    """The most recently written committed output of a stage for a scan (any key), verified
+    (:meth:`Cache.latest`: corrupt entries are moved aside)."""
+    return cache.latest(stage, scan_id)
 
 
 def stage_entries(cfg, manifest, cache: Cache, row, stages, latest: bool = False) -> dict[str, Entry | None]:

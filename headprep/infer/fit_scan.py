@@ -203,6 +203,7 @@ def load_scan(
     flame,
     pipeline: str | Path | None = None,
     manifest: str | Path | None = None,
+    root: str | Path | None = None,
 ) -> ScanTrainData:
     """The scan's sample + fit-flame outputs as training data (exact keys given ``pipeline`` and ``manifest``;
     else the most recent outputs)."""
@@ -217,7 +218,7 @@ def load_scan(
         from headprep.manifest import read_manifest
         from headprep.runner import stage_keys
 
-        m = read_manifest(manifest)
+        m = read_manifest(manifest, root)
         rows = [r for r in m.rows if r.scan_id == scan_id]
         if not rows:
             raise StageError("E719", f"scan {scan_id!r} is not in manifest {manifest}", "check --scan")
@@ -246,7 +247,9 @@ def load_scan(
         raise StageError("E719", f"scan {scan_id!r}: {exc.message}", exc.hint) from exc
 
 
-def scan_ids_of(scans: list[str], manifest: str | Path | None, split: str | None) -> list[str]:
+def scan_ids_of(
+    scans: list[str], manifest: str | Path | None, split: str | None, root: str | Path | None = None
+) -> list[str]:
     """The ``--scan`` ids plus, with ``split``, every scan of that manifest split (E902 if none)."""
     ids = list(scans)
     if split is not None:
@@ -254,7 +257,9 @@ def scan_ids_of(scans: list[str], manifest: str | Path | None, split: str | None
             raise StageError("E902", "--split needs --manifest", "e.g. --manifest manifest.csv --split test")
         from headprep.manifest import read_manifest
 
-        ids += [r.scan_id for r in read_manifest(manifest).rows if r.split == split and r.scan_id not in ids]
+        ids += [
+            r.scan_id for r in read_manifest(manifest, root).rows if r.split == split and r.scan_id not in ids
+        ]
     if not ids:
         raise StageError("E902", "no scan to fit", "pass --scan ID (repeatable) or --manifest M --split test")
     return ids

@@ -166,6 +166,12 @@ class TrainConfig(StageConfig):
     )
     seed: int = Field(42, description="seed of the initialisation, the batch order and the point draws")
     lr: float = Field(1e-3, description="Adam learning rate")
+    lr_final_frac: float = Field(
+        1.0,
+        ge=0.0,
+        le=1.0,
+        description="stage 1: cosine decay of lr to lr x this at the last step (1: constant, the reference)",
+    )
     adam_betas: tuple[float, float] = Field((0.9, 0.999), description="Adam betas")
     grad_clip: float = Field(0.1, description="clip the global gradient norm to this (0: off)")
     batch_size: int = Field(32, description="scans per step per process")

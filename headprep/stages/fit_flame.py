@@ -36,7 +36,7 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 from pathlib import Path
-from typing import ClassVar, Literal
+from typing import Annotated, ClassVar, Literal
 
 import numpy as np
 from pydantic import Field
@@ -54,15 +54,18 @@ def _f(default, description: str, **kw):
     return Field(default, description=description, **kw)
 
 
+_Iters = Annotated[int, Field(ge=0, le=1000)]  # LM iterations of one solver pass
+
+
 class Config(StageConfig):
     """fit-flame settings; defaults follow flame-fitting ``fit_scan.py`` (flame.md 6.1, 6.6)."""
 
     n_shape: int = _f(100, "identity components fitted", ge=1, le=300)
     n_expr: int = _f(50, "expression components fitted", ge=0, le=100)
     # -- similarity alignment
-    min_landmarks: int = _f(12, "fewest valid inner landmarks to align (else E621)", ge=4)
+    min_landmarks: int = _f(12, "fewest valid inner landmarks to align (else E621)", ge=4, le=51)
     align_trim: float = _f(2.5, "trim landmark pairs beyond this x the median residual", gt=1)
-    align_max_iter: int = _f(10, "trimming rounds at most", ge=1)
+    align_max_iter: int = _f(10, "trimming rounds at most", ge=1, le=1000)
     max_align_rms_mm: float = _f(20.0, "mean-shape alignment RMS above this is not a face (E622)", gt=0)
     scale_mode: Literal["auto", "declared", "estimate"] = _f(
         "auto",
@@ -74,7 +77,7 @@ class Config(StageConfig):
     max_spread_mm: float = _f(25.0, "landmarks whose multi-view spread exceeds this are invalid", gt=0)
     contour_weight: float = _f(0.0, "weight of the 17 contour landmarks relative to the inner 51", ge=0)
     # -- scan samples and gates
-    n_samples: int = _f(12000, "area-uniform scan samples for the scan-to-model term", ge=100)
+    n_samples: int = _f(12000, "area-uniform scan samples for the scan-to-model term", ge=100, le=1_000_000)
     crop_radius_m: float = _f(0.2, "crop sphere around the landmark centroid (FLAME frame)", gt=0)
     sample_plane_margin_m: float = _f(0.03, "sample down to this far below the template neck plane", ge=0)
     neck_plane_margin_m: float = _f(0.005, "pairs must lie this far above the fitted neck plane", ge=-0.1)
@@ -86,8 +89,8 @@ class Config(StageConfig):
     )
     exclude_mouth_ring: bool = _f(True, "drop pairs on faces around the mouth hole (inner lips)")
     # -- solver passes: rigid; landmarks only (+ shape, expression, neck, jaw); + scan terms; + eyes
-    iterations: tuple[int, int, int, int] = _f(
-        (8, 10, 25, 10), "LM iterations at most per pass: rigid, landmarks, shape, full"
+    iterations: tuple[_Iters, _Iters, _Iters, _Iters] = _f(
+        (8, 10, 25, 10), "LM iterations at most per pass: rigid, landmarks, shape, full (each 0 to 1000)"
     )
     gate_mm: tuple[float, float, float, float] = _f(
         (20.0, 20.0, 10.0, 5.0), "distance gate per pass (annealed; unused by the landmark pass)"
@@ -98,7 +101,7 @@ class Config(StageConfig):
     lmk_prior_scale: float = _f(
         100.0, "prior multiplier in the landmark-only pass (flame-fitting fit_lmk3d: 1e-6 on beta, psi)", gt=0
     )
-    corr_every: int = _f(1, "recompute correspondences every k iterations", ge=1)
+    corr_every: int = _f(1, "recompute correspondences every k iterations", ge=1, le=1000)
     w_s2m: float = _f(4.0, "scan-to-model weight (flame-fitting 2.0^2)", ge=0)
     w_m2s: float = _f(2.0, "model-to-scan weight on the face region", ge=0)
     knee_mm: float = _f(10.0, "Geman-McClure knee", gt=0)
@@ -121,7 +124,7 @@ class Config(StageConfig):
     max_abs_expr: float = _f(5.0, "flag: |psi| above this", gt=0)
     max_pose_rad: float = _f(1.0, "flag: a neck / jaw / eye rotation angle above this", gt=0)
     min_face_coverage: float = _f(0.5, "flag: share of FLAME face vertices the scan covers below this", ge=0)
-    qa_size: int = _f(256, "QA panel side in pixels (0: no QA image)", ge=0)
+    qa_size: int = _f(256, "QA panel side in pixels (0: no QA image)", ge=0, le=4096)
 
 
 ARRAY_FIELDS = (

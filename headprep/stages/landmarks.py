@@ -63,7 +63,7 @@ class Config(StageConfig):
         3.0, gt=0.0, description="outlier if farther than k x median distance to the median"
     )
     outlier_floor_m: float = Field(0.004, ge=0.0, description="never reject lifts closer than this (m)")
-    min_views: int = Field(1, ge=1, description="views needed for a valid landmark")
+    min_views: int = Field(1, ge=1, le=128, description="views needed for a valid landmark")
     backoff_m: float = Field(
         0.02, gt=0.0, description="re-projection ray starts this far in front of the point (m)"
     )
@@ -73,7 +73,7 @@ class Config(StageConfig):
         description="drop a lift whose depth differs from the median rendered "
         "depth of its pixel window by more than this (m): its ray went through a hole",
     )
-    hole_window_px: int = Field(8, ge=1, description="half size (px) of that window")
+    hole_window_px: int = Field(8, ge=1, le=256, description="half size (px) of that window")
 
 
 @dataclass(frozen=True)

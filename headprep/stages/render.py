@@ -60,10 +60,11 @@ class Config(StageConfig):
     yaws_deg: tuple[float, ...] = Field(
         (-30.0, -15.0, 0.0, 15.0, 30.0),
         min_length=1,
+        max_length=64,
         description="yaw angles (deg) of the pitch-0 ring; + = subject's left",
     )
     pitches_deg: tuple[float, ...] = Field(
-        (15.0, -15.0), description="extra views at yaw 0 with these pitches (deg); + = above"
+        (15.0, -15.0), max_length=64, description="extra views at yaw 0 with these pitches (deg); + = above"
     )
     fov_deg: float = Field(30.0, gt=5.0, lt=120.0, description="horizontal field of view (deg)")
     margin: float = Field(1.1, gt=0.5, description="frame half-width / half-size of the head region")
@@ -71,7 +72,9 @@ class Config(StageConfig):
         0.30, gt=0.0, description="the head region: top part of the scan along up (m)"
     )
     ambient: float = Field(0.35, ge=0.0, le=1.0, description="ambient share of the head-light shading")
-    probe_size: int = Field(256, ge=64, description="image size (px) of the orientation probe renders")
+    probe_size: int = Field(
+        256, ge=64, le=4096, description="image size (px) of the orientation probe renders"
+    )
     probe_upsample: int = Field(1, ge=0, le=3, description="dlib upsampling in the orientation probe")
     compress: bool = Field(
         False, description="deflate artifact.npz (smaller, slower)", json_schema_extra={"cache": False}

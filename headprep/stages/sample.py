@@ -62,20 +62,27 @@ from headprep.stages.sample_qa import qa_sample_image
 LOG = logging.getLogger("headprep")
 STAGE_VERSION = 1
 FRAME = "training (FLAME6: 6 x FLAME metres, template z-range centred)"
+MAX_POINTS = 10_000_000  # upper bound of every point count below (memory: ~40 bytes a point)
 
 
 class Config(StageConfig):
     """sample settings (defaults = GANHead's preprocess.py)."""
 
-    n_near_face: int = Field(70000, ge=0, description="near-surface points drawn from the face region")
-    n_near_rest: int = Field(30000, ge=0, description="near-surface points drawn from the rest of the scan")
+    n_near_face: int = Field(
+        70000, ge=0, le=MAX_POINTS, description="near-surface points drawn from the face region"
+    )
+    n_near_rest: int = Field(
+        30000, ge=0, le=MAX_POINTS, description="near-surface points drawn from the rest of the scan"
+    )
     near_sigma: float = Field(
         0.01,
         gt=0,
         description="std of the Gaussian offset of near-surface points "
         "(training units; 6 units ~ 1 m, so 0.01 ~ 1.7 mm)",
     )
-    n_uniform: int = Field(100000, ge=0, description="points uniform in the training-frame cube")
+    n_uniform: int = Field(
+        100000, ge=0, le=MAX_POINTS, description="points uniform in the training-frame cube"
+    )
     uniform_bound: float = Field(1.0, gt=0, description="half-size of the uniform cube (training units)")
     face_region: Literal["z_half", "flame_face"] = Field(
         "z_half",
@@ -88,13 +95,15 @@ class Config(StageConfig):
         "uniformly (GANHead), 'area' = area-uniform surface points",
     )
     inside_threshold: float = Field(0.5, description="inside where the generalised winding number exceeds it")
-    n_surface: int = Field(100000, ge=1, description="area-uniform surface points with normal and colour")
-    n_views: int = Field(9, ge=1, description="training views; view k has yaw 2 pi k / n_views")
-    view_size: int = Field(256, ge=8, description="training view size in pixels")
+    n_surface: int = Field(
+        100000, ge=1, le=MAX_POINTS, description="area-uniform surface points with normal and colour"
+    )
+    n_views: int = Field(9, ge=1, le=72, description="training views; view k has yaw 2 pi k / n_views")
+    view_size: int = Field(256, ge=8, le=2048, description="training view size in pixels")
     view_extent: float = Field(
         1.0, gt=0, description="half-width of the orthographic window (training units)"
     )
-    qa_slice_size: int = Field(128, ge=8, description="resolution of the QA winding-number slice")
+    qa_slice_size: int = Field(128, ge=8, le=2048, description="resolution of the QA winding-number slice")
 
 
 @dataclass(frozen=True)

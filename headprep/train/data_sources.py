@@ -116,7 +116,7 @@ def cache_dataset(
     from headprep.runner import select_rows, stage_keys
 
     d = cfg.data
-    manifest = read_manifest(d.manifest)
+    manifest = read_manifest(d.manifest, d.root or None)
     rows = select_rows(manifest, splits=tuple(d.splits))
     cache = Cache(d.cache_dir)
     stages = ["sample", "fit-flame"] + (["skin-targets"] if with_nn else [])

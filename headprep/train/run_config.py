@@ -28,6 +28,12 @@ class DataConfig(StageConfig):
     )
     cache_dir: str = Field("headprep-cache", description="stage cache folder (source = 'cache')")
     manifest: str = Field("manifest.csv", description="manifest of the scans to train on (source = 'cache')")
+    root: str = Field(
+        "",
+        description="dataset root, as --root of the pipeline commands: needed when the manifest's "
+        "#root= line lies outside the manifest's folder (empty: the manifest's folder)",
+        json_schema_extra={"cache": False},
+    )
     pipeline: str = Field(
         "",
         description="pipeline TOML the cache was built with: exact stage keys; "

@@ -134,6 +134,8 @@ def train_stage1(
     with progress:
         task = progress.add_task(f"stage 1 ({cfg.name})", total=end, completed=start, rate="-", loss="-")
         for step, batch in zip(range(start, end), loader):
+            for group in opt.param_groups:  # a function of the step alone: resumes exactly
+                group["lr"] = lr_at(tc.lr, tc.lr_final_frac, step, end)
             pretrain = sampler.epoch_of(step) < tc.pretrain_epochs
             out = net(
                 batch.to(info.device),
@@ -185,6 +187,14 @@ def train_stage1(
             result.step = done
     ddp.barrier(info)
     return result
+
+
+def lr_at(lr: float, final_frac: float, step: int, total: int) -> float:
+    """Cosine decay from ``lr`` at step 0 to ``lr * final_frac`` at the last step."""
+    if final_frac >= 1.0 or total <= 1:
+        return lr
+    t = min(step / (total - 1), 1.0)
+    return lr * (final_frac + (1.0 - final_frac) * 0.5 * (1.0 + math.cos(math.pi * t)))
 
 
 def _checkpoint(out_dir: Path, model, opt, step: int, run_cfg: dict, key: str, scan_ids: list[str]) -> Path:

@@ -56,7 +56,7 @@ def test_config_show_and_unknown_key():
     res = RUNNER.invoke(app, ["config", "show", "--config", "pipelines/demo.toml"])
     assert res.exit_code == 0 and "flame.source" in res.output
     res = RUNNER.invoke(app, ["config", "show", "--set", "render.nope=1"])
-    assert res.exit_code == 1 and "[E401]" in res.output
+    assert res.exit_code == 2 and "[E401]" in res.output  # config errors are usage errors
 
 
 def test_bad_shard_is_usage_error(tmp_path):

@@ -36,12 +36,16 @@ def test_manifest_round_trip_with_root_line(tmp_path):
     data.mkdir()
     (data / "a.obj").write_text("v 0 0 0\n")
     m = glob_manifest(data, "*.obj", unit="mm")
-    out = tmp_path / "elsewhere" / "m.csv"
-    write_manifest(m.rows, out, data)
-    back = read_manifest(out)
+    above = tmp_path / "m.csv"  # the root lies inside the manifest's folder: the line narrows it
+    write_manifest(m.rows, above, data)
+    back = read_manifest(above)
     assert back.rows == m.rows
     assert back.root.resolve() == data.resolve()
-    assert back.resolve(back.rows[0]) == (data / "a.obj")
+    assert back.resolve(back.rows[0]).resolve() == (data / "a.obj").resolve()
+    out = tmp_path / "elsewhere" / "m.csv"  # outside the root: --root must confirm the line
+    write_manifest(m.rows, out, data)
+    back = read_manifest(out, data)
+    assert back.rows == m.rows and back.root.resolve() == data.resolve()
 
 
 @pytest.mark.parametrize("bad", ["../outside.obj", "/etc/passwd", "link/x.obj"])

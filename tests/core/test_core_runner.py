@@ -205,7 +205,8 @@ def test_without_keep_going_unstarted_scans_are_not_run(data, tmp_cache):
 
 
 def test_a_dead_worker_fails_its_scan_at_the_first_uncached_stage(data, tmp_cache):
-    """A chain whose process died: stages already in the cache count, the next fails E698."""
+    """A chain whose process died: stages already in the cache count (as cached: they were
+    there before the run), the next fails E698."""
     from headprep.executors import Died
 
     good = [r for r in runner.select_rows(data) if r.scan_id in ("s0", "s1")]
@@ -220,6 +221,7 @@ def test_a_dead_worker_fails_its_scan_at_the_first_uncached_stage(data, tmp_cach
     s_render, s_lmk = runner.run_pipeline(
         ["render", "landmarks"], cfg, data, tmp_cache, executor=Dies(), rows=good, keep_going=True
     )
-    assert s_render.computed == 1 and [f["scan_id"] for f in s_render.failed] == ["s1"]
+    assert (s_render.computed, s_render.cached) == (0, 1)
+    assert [f["scan_id"] for f in s_render.failed] == ["s1"]
     assert [(f["scan_id"], f["code"]) for f in s_lmk.failed] == [("s0", "E698")]
     assert s_lmk.blocked == ["s1"] and "killed" in s_lmk.failed[0]["message"]
