@@ -172,6 +172,9 @@ class TrainConfig(StageConfig):
         le=1.0,
         description="stage 1: cosine decay of lr to lr x this at the last step (1: constant, the reference)",
     )
+    lr_decay_start: float = Field(
+        0.0, ge=0.0, lt=1.0, description="stage 1: fraction of the run at constant lr before the cosine decay"
+    )
     adam_betas: tuple[float, float] = Field((0.9, 0.999), description="Adam betas")
     grad_clip: float = Field(0.1, description="clip the global gradient norm to this (0: off)")
     batch_size: int = Field(32, description="scans per step per process")

@@ -135,7 +135,7 @@ def train_stage1(
         task = progress.add_task(f"stage 1 ({cfg.name})", total=end, completed=start, rate="-", loss="-")
         for step, batch in zip(range(start, end), loader):
             for group in opt.param_groups:  # a function of the step alone: resumes exactly
-                group["lr"] = lr_at(tc.lr, tc.lr_final_frac, step, end)
+                group["lr"] = lr_at(tc.lr, tc.lr_final_frac, step, end, tc.lr_decay_start)
             pretrain = sampler.epoch_of(step) < tc.pretrain_epochs
             out = net(
                 batch.to(info.device),
@@ -189,11 +189,13 @@ def train_stage1(
     return result
 
 
-def lr_at(lr: float, final_frac: float, step: int, total: int) -> float:
-    """Cosine decay from ``lr`` at step 0 to ``lr * final_frac`` at the last step."""
-    if final_frac >= 1.0 or total <= 1:
+def lr_at(lr: float, final_frac: float, step: int, total: int, start: float = 0.0) -> float:
+    """``lr`` for the first ``start`` fraction of the run, then a cosine decay to
+    ``lr * final_frac`` at the last step."""
+    first = start * (total - 1)
+    if final_frac >= 1.0 or total <= 1 or step <= first:
         return lr
-    t = min(step / (total - 1), 1.0)
+    t = min((step - first) / (total - 1 - first), 1.0)
     return lr * (final_frac + (1.0 - final_frac) * 0.5 * (1.0 + math.cos(math.pi * t)))
 
 

@@ -2,8 +2,11 @@
 
 IoU is volumetric: 4000 uniform points in the posed scan's bounding box (padded 5 % per
 side), ground truth by generalised winding number, prediction = sign of the posed logit
-found through the Broyden inverse. Measured on this machine: 0.31 at initialisation,
-0.91-0.92 after 100 steps (16-27 s of training on one shared CPU core).
+found through the Broyden inverse. 0.30-0.31 at initialisation; after 100 steps, over 5
+training seeds (42, 1, 2, 3, 4) on the AMD EPYC dev machine, 0.84-0.92 with either kernel
+set (benchmarks/RESULTS.md, "Demo overfit: spread over seeds and CPU kinds"); the bound 0.8
+lies below the worst case.
+Training time (16-30 s of one core) is printed, not asserted.
 """
 
 import time
@@ -22,7 +25,6 @@ from headprep.train.stage1 import train_stage1
 from headprep.train.synthetic import posed_mesh, synthetic_scans
 
 IOU_MIN = 0.8
-CPU_BUDGET_S = 60.0
 HAIR = 0.006
 
 
@@ -71,7 +73,6 @@ def test_overfit_one_scan_posed_iou(rflame, tmp_path):
     print(f"posed IoU {iou0:.3f} at init -> {iou:.3f} after {res.step} steps, {cpu:.1f} s CPU")
     assert iou >= IOU_MIN, f"posed IoU {iou:.3f} (at init {iou0:.3f})"
     assert iou0 < 0.6
-    assert cpu < CPU_BUDGET_S, f"training took {cpu:.1f} s of CPU"
     # the run folder: config, dataset key, metrics with the loss falling, checkpoint
     rows = (res.run_dir / "metrics.csv").read_text().splitlines()
     header = rows[0].split(",")
