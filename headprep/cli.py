@@ -55,6 +55,13 @@ def _setup_logging(verbose: bool) -> None:
     )
 
 
+def _model_flame_note(lm) -> None:
+    """The stand-in notice for a checkpoint trained with the stand-in FLAME."""
+    from headprep.console import flame_note
+
+    flame_note(lm.config.flame, getattr(lm.flame, "name", None))
+
+
 def _parse_shard(text: str | None) -> tuple[int, int] | None:
     if not text:
         return None
@@ -70,10 +77,11 @@ def _parse_shard(text: str | None) -> tuple[int, int] | None:
 def _stages(opts: dict, stages: list[str]) -> None:
     """Shared body of every stage command and of ``run``."""
     from headprep.config import load_config
-    from headprep.console import CONSOLE, stage_progress
-    from headprep.executors import make_executor
+    from headprep.console import CONSOLE, flame_note, note, stage_progress
+    from headprep.executors import check_executor_args, make_executor
     from headprep.manifest import read_manifest
     from headprep.pathcheck import check_cache
+    from headprep.preflight import preflight
     from headprep.report_text import print_summary
     from headprep.runner import run_pipeline, select_rows
     from headprep.stages import get_spec
@@ -95,20 +103,31 @@ def _stages(opts: dict, stages: list[str]) -> None:
         manifest = read_manifest(opts["manifest"], opts["root"])
         workers = opts["workers"] if opts["workers"] is not None else cfg.run.workers
         rows = select_rows(manifest, _parse_shard(opts["shard"]))
-        executor = make_executor(opts["executor"] or cfg.run.executor, workers, opts["address"])
-        with executor, stage_progress() as progress:
-            summaries = run_pipeline(
-                stages,
-                cfg,
-                manifest,
-                opts["cache"],
-                executor=executor,
-                rows=rows,
-                force=opts["force"],
-                keep_going=opts["keep_going"],
-                progress=progress,
-                on_stage=lambda s: print_summary(CONSOLE, [s]),  # printed before the summary file is written
-            )
+        kind = opts["executor"] or cfg.run.executor
+        check_executor_args(kind, workers)  # usage errors (exit 2) before any check
+        with make_executor(kind, workers, opts["address"]) as executor:
+            pre = preflight(cfg, manifest, rows, stages, opts["cache"], keep_going=opts["keep_going"],
+                            force=opts["force"], executor=executor)  # fmt: skip
+            if pre.flame is not None:
+                flame_note(cfg.flame, pre.flame["name"])
+            for w in pre.warnings:
+                note(f"warning: {w}")
+            with stage_progress() as progress:
+                summaries = run_pipeline(
+                    stages,
+                    cfg,
+                    manifest,
+                    opts["cache"],
+                    executor=executor,
+                    rows=rows,
+                    force=opts["force"],
+                    keep_going=opts["keep_going"],
+                    progress=progress,
+                    on_stage=lambda s: print_summary(
+                        CONSOLE, [s]
+                    ),  # printed before the summary file is written
+                    flame_info=pre.flame,
+                )
     except HeadprepError as exc:
         _fail(exc)
     if any(not s.ok for s in summaries):
@@ -163,22 +182,30 @@ def run_cli(config: ConfigOpt = None, manifest: ManifestOpt = Path("manifest.csv
 @app.command("status")
 def status_cli(config: ConfigOpt = None, manifest: ManifestOpt = Path("manifest.csv"),
                cache: CacheOpt = DEFAULT_CACHE, set_: SetOpt = None, root: RootOpt = None,
-               scans: Annotated[bool, typer.Option("--scans", help="one line per scan")] = False) -> None:
-    """Show, per stage, how many scans are cached, stale, failed or missing."""
+               scans: Annotated[bool, typer.Option("--scans", help="one line per scan (with its flags)")] = False,
+               check: Annotated[bool, typer.Option("--check", help="exit 1 when any stage of any scan failed or is stale")] = False) -> None:
+    """Show, per stage, how many scans are cached, stale, failed or missing, and the flagged fits.
+
+    Exit 0 (also with failures) unless --check: then 1 when any (stage, scan) is failed,
+    error (its key cannot be computed, e.g. a missing file) or stale."""
     from headprep.config import load_config
     from headprep.console import CONSOLE
     from headprep.manifest import read_manifest
-    from headprep.report_text import print_status
+    from headprep.report_text import print_status, status_counts
     from headprep.runner import scan_status, select_rows
     from headprep.stages import built_stages
+    flagged: dict[str, list[str]] = {}
     try:
         cfg = load_config(config, set_ or [])
         m = read_manifest(manifest, root)
         rows = select_rows(m)
-        table = scan_status(cfg, m, cache, rows, built_stages())
+        table = scan_status(cfg, m, cache, rows, built_stages(), flagged=flagged)
     except HeadprepError as exc:
         _fail(exc)
-    print_status(CONSOLE, table, per_scan=scans)
+    print_status(CONSOLE, table, per_scan=scans, flagged=flagged)
+    counts = status_counts(table)
+    if check and (counts["failed"] or counts["error"] or counts["stale"]):
+        raise typer.Exit(code=1)
 # fmt: on
 
 
@@ -206,7 +233,10 @@ def train_cli(config: ConfigOpt = None,
     if cache is not None:
         overrides.append(f"data.cache_dir={cache}")
     try:
-        res = run_from_config(load_train_config(config, overrides), resume=resume)
+        tcfg = load_train_config(config, overrides)
+        from headprep.console import flame_note
+        flame_note(tcfg.flame)
+        res = run_from_config(tcfg, resume=resume)
     except HeadprepError as exc:
         _fail(exc)
     CONSOLE.print(f"stage {res.stage} done: {res.step} steps, run folder {res.run_dir}")
@@ -240,6 +270,7 @@ def generate_cli(checkpoint: CkptOpt, out: Annotated[Path, typer.Option("--out",
     try:
         check_out(out)
         lm = load_model(checkpoint, device=device)
+        _model_flame_note(lm)
         s = GenerateSettings(n=n, seed=seed, scale=scale, sigma=sigma, interpolate=interpolate, steps=steps,
                              mesh=MeshConfig(resolution=resolution), views=views, size=size)
         res = generate(lm, s, out)
@@ -272,6 +303,7 @@ def animate_cli(checkpoint: CkptOpt, out: Annotated[Path, typer.Option("--out", 
         from headprep.pathcheck import check_out
         check_out(out)
         lm = load_model(checkpoint, device=device)
+        _model_flame_note(lm)
         av = Avatar.load(avatar, lm) if avatar is not None else training_avatar(lm, scan)
         over = cli_frame(jaw, neck, global_orient, leye, reye, expression)
         frames = [f for p in (sequence or []) for f in load_sequence(p)] or [{}]
@@ -304,6 +336,7 @@ def fit_scan_cli(checkpoint: CkptOpt, scan: Annotated[list[str] | None, typer.Op
         check_out(out)
         ids = scan_ids_of(scan or [], manifest, split, root)
         lm = load_model(checkpoint, device=device)
+        _model_flame_note(lm)
         s = FitSettings(steps=steps, lr=lr, seed=seed, mesh=MeshConfig(resolution=resolution))
         for sid in ids:
             rec = fit_scan(lm, load_scan(cache, sid, lm.flame, config, manifest, root), s, out / sid)
@@ -339,6 +372,8 @@ def evaluate_cli(config: ConfigOpt = None, manifest: ManifestOpt = Path("manifes
         cfg = load_config(config, set_ or [])
         m = read_manifest(manifest, root)
         rows = select_rows(m, splits=tuple(split) if split else ("train", "val", "test"))
+        from headprep.console import flame_note
+        flame_note(cfg.flame)
         settings = EvalSettings(n_points=n_points, threshold=threshold, face_rule=face_rule, latest=latest, seed=cfg.run.seed)
         result = evaluate(cfg, m, cache, rows, settings, recon_dir=recon)
         paths = write_tables(result, out or cache / "evaluation")
@@ -371,6 +406,8 @@ def report_cli(config: ConfigOpt = None, manifest: ManifestOpt = Path("manifest.
         cfg = load_config(config, set_ or [])
         m = read_manifest(manifest, root)
         rows = select_rows(m)
+        from headprep.console import flame_note
+        flame_note(cfg.flame)
         res = build_report(cfg, m, cache, rows, out, runs_dir=runs, eval_json=eval_json, images=images,
                            latest=latest, max_scans=max_scans)
     except HeadprepError as exc:
@@ -417,6 +454,13 @@ def manifest_glob_cli(root: Path, pattern: str,
         from headprep.pathcheck import check_out
         check_out(out, "file")
         m = glob_manifest(root, pattern, unit, not no_hash, up, forward)
+        if not m.rows:
+            raise HeadprepError(
+                "E114",
+                f"no file under {root} matches {pattern!r}" + ("" if Path(root).is_dir() else f" ({root} is not a folder)"),
+                "check ROOT and quote the pattern so the shell does not expand it, e.g. '**/*.obj' "
+                "(matches every .obj below ROOT; the pattern is case-sensitive)",
+            )
         write_manifest(m.rows, out, root)
     except HeadprepError as exc:
         _fail(exc)
@@ -450,24 +494,40 @@ def manifest_faceverse_cli(root: Path,
 def export_ganhead_cli(config: ConfigOpt = None, manifest: ManifestOpt = Path("manifest.csv"),
                        cache: CacheOpt = DEFAULT_CACHE, set_: SetOpt = None, root: RootOpt = None,
                        out: Annotated[Path, typer.Option("--out", "-o", help="output folder")] = Path("ganhead_data"),
+                       split: Annotated[list[str] | None, typer.Option("--split", help="train, val or test (repeatable; default train): one csv per split")] = None,
+                       include_flagged: Annotated[bool, typer.Option("--include-flagged", help="also export fits that are implausible or carry a flag")] = False,
+                       allow_standin: Annotated[bool, typer.Option("--allow-standin", help="export fits made with the seeded stand-in FLAME (tests, demo)")] = False,
                        overwrite: Annotated[bool, typer.Option("--overwrite", help="write into a non-empty --out headprep did not make")] = False) -> None:
-    """Write OUT/<id>/{occupancy.npz, surface.npz, multi_view_256/, <id>_flame.pkl, <id>.obj} + the csv."""
+    """Write OUT/<id>/{occupancy.npz, surface.npz, multi_view_256/, <id>_flame.pkl, <id>.obj} + one csv per split.
+
+    Train only by default (faceverse.csv; --split val / test: faceverse_val.csv /
+    faceverse_test.csv); flagged fits and stand-in fits are left out / refused unless asked for."""
     from headprep.config import load_config
-    from headprep.console import CONSOLE
-    from headprep.export_run import export_ganhead
+    from headprep.console import CONSOLE, flame_note
+    from headprep.export_run import SPLIT_CSV, export_ganhead
     from headprep.manifest import read_manifest
+    from headprep.report_text import left_out_lines
     from headprep.runner import select_rows
     try:
+        if bad := [s for s in split or () if s not in SPLIT_CSV]:
+            raise HeadprepError("E902", f"--split {', '.join(bad)}: no such split", "train, val or test (repeatable)")
         cfg = load_config(config, set_ or [])
         m = read_manifest(manifest, root)
-        done, failed = export_ganhead(cfg, m, cache, select_rows(m, splits=("train", "val", "test")), out,
-                                      overwrite=overwrite)
+        if allow_standin:
+            flame_note(cfg.flame)
+        res = export_ganhead(cfg, m, cache, select_rows(m, splits=("train", "val", "test", "exclude")), out,
+                             overwrite=overwrite, splits=tuple(split or ("train",)),
+                             include_flagged=include_flagged, allow_standin=allow_standin)
     except HeadprepError as exc:
         _fail(exc)
-    CONSOLE.print(f"exported {len(done)} scans to {out}")
-    for f in failed:
+    per = ", ".join(f"{name} {len(ids)}" for name, ids in res.csvs.items())
+    CONSOLE.print(f"exported {len(res.done)} scans to {out} ({per}; FLAME {res.flame.get('name')})",
+                  highlight=False)
+    for line in left_out_lines(res.left_out):
+        CONSOLE.print(f"  [yellow]{line}[/yellow]", highlight=False)
+    for f in res.failed:
         CONSOLE.print(f"  [red]{f['scan_id']}: [{f['code']}] {f['message']}[/red]")
-    if failed:
+    if res.failed:
         raise typer.Exit(code=1)
 
 

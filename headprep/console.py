@@ -26,3 +26,17 @@ def stage_progress(console: Console = CONSOLE) -> Progress:
         transient=False,
         disable=not console.is_terminal,
     )
+
+
+def note(text: str, style: str = "yellow") -> None:
+    """One line on stderr, never wrapped (notices such as the stand-in FLAME line)."""
+    ERR_CONSOLE.print(text, style=style, soft_wrap=True, markup=False, highlight=False)
+
+
+def flame_note(flame_cfg, name: str | None = None) -> None:
+    """The stand-in notice (:func:`headprep.flame.source.standin_notice`) when ``flame_cfg``
+    selects the stand-in; nothing for the real files."""
+    if getattr(flame_cfg, "source", None) == "standin":
+        from headprep.flame.source import standin_notice
+
+        note(standin_notice(flame_cfg, name))

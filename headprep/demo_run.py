@@ -47,6 +47,11 @@ def run_demo(
     from headprep.demo import build_demo
 
     out = Path(out)
+    cfg = load_config(PRESET if PRESET.is_file() else None)
+    if not build_only:
+        from headprep.console import flame_note
+
+        flame_note(cfg.flame)  # the demo uses the stand-in on purpose; it still says so
     console.rule("demo data")
     build_demo(out, n_scans=n_scans, seed=seed, overwrite=overwrite)
     _hold_out_last(out / "manifest.csv")
@@ -55,7 +60,6 @@ def run_demo(
     )
     if build_only:
         return 0
-    cfg = load_config(PRESET if PRESET.is_file() else None)
     manifest = read_manifest(out / "manifest.csv")
     rows = select_rows(manifest)
     cache_root = out / "cache"

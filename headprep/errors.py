@@ -15,13 +15,16 @@ E105 face indexes past the vertex list E106 no face with non-zero area
 E107 texture unreadable (warning path) E108 unsupported mesh format
 E111 manifest path escapes the dataset root (or #root= widens it)
 E112 manifest malformed                E113 manifest sha256 mismatch
+E114 manifest glob matched no file
 E201 upstream artifact missing         E202 cache artifact corrupt
 E203 cache folder unusable (a file, a name too long, not writable)
+E204 not enough free space for the cache (preflight estimate)
 E301 output contract violated
 E401 unknown config key                E402 bad config value / --set
 E501 FLAME file missing                E502 pickle refused (unsafe global)
 E503 FLAME file malformed
-E6xx stage-specific (see each stage module's docstring)
+E6xx stage-specific (see each stage module's docstring); E684 export of stand-in FLAME
+     fits without --allow-standin
 E696 no space left on device           E697 out of memory
 E698 worker process died               E699 unexpected exception (a bug)
 E901 stage not built yet               E902 bad command-line usage

@@ -342,14 +342,19 @@ EXECUTORS = ("local", "ray")
 MAX_WORKERS = 1024
 
 
-def make_executor(kind: str = "local", workers: int = 1, address: str | None = None):
-    """``kind`` is ``"local"`` or ``"ray"``; ``workers`` 1..:data:`MAX_WORKERS` (E902 otherwise)."""
+def check_executor_args(kind: str, workers: int) -> None:
+    """E902 unless ``kind`` is an executor and ``workers`` is 1..:data:`MAX_WORKERS`."""
     if kind not in EXECUTORS:
         raise HeadprepError("E902", f"--executor {kind!r}: no such executor", "local or ray")
     if not 1 <= workers <= MAX_WORKERS:
         raise HeadprepError(
             "E902", f"--workers {workers}: expected 1 to {MAX_WORKERS}", "e.g. --workers 4 (one per core)"
         )
+
+
+def make_executor(kind: str = "local", workers: int = 1, address: str | None = None):
+    """``kind`` is ``"local"`` or ``"ray"``; ``workers`` 1..:data:`MAX_WORKERS` (E902 otherwise)."""
+    check_executor_args(kind, workers)
     if kind == "ray":
         return RayExecutor(address, workers)
     if workers == 1:

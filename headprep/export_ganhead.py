@@ -7,7 +7,15 @@ Layout written by :func:`export_scan` and :func:`write_csv` (reference/ganhead.m
     <out_dir>/<scan_id>/surface.npz            surface_points, surface_normals, surface_colors
     <out_dir>/<scan_id>/multi_view_256/%04d_{normal,rgb}.png   RGBA uint8, 9 yaw views
     <out_dir>/<scan_id>/<scan_id>_flame.pkl    dict(scale, transl, pose, betas) of numpy arrays
-    <out_dir>/faceverse.csv                    id,dataset (row order = latent-code index)
+                                               (+ ``flame``: {source, name} of the FLAME model)
+    <out_dir>/faceverse.csv                    id,dataset[,flame_source,flame_model]
+                                               (row order = latent-code index)
+
+The reference reads the pkl with ``pandas.read_pickle`` and uses only its four arrays, and
+the csv with ``pandas.read_csv(data_list, dtype=str)`` and only its ``id`` column
+(``lib/dataset/datamodule.py``, ``precompute.py``): an extra key and extra columns are
+ignored there, while a ``#`` comment line would be read as a scan (no ``comment=``), so the
+FLAME model is stamped as a key and as columns, never as a comment.
 
 (``headprep export ganhead`` builds each ``<scan_id>/`` in a temporary sibling and renames it
 into place, then writes the csv: :mod:`headprep.export_run`.)
@@ -35,7 +43,8 @@ and 0 on the white background (pytorch3d's hard blend); the reference loader dro
 with ``convert('RGB')``.
 
 Error codes: E681 no GANHead parameters; E682 malformed parameters; E683 the parameters
-do not describe the fitted scan (frame check failed).
+do not describe the fitted scan (frame check failed); E684 (:mod:`headprep.export_run`)
+stand-in FLAME fits exported without ``--allow-standin``.
 """
 
 from __future__ import annotations
@@ -205,6 +214,7 @@ def export_scan(
     ganhead_params: dict | None = None,
     *,
     check_scan_frame: bool = True,
+    flame_info: dict | None = None,
 ) -> Path:
     """Write one scan's GANHead files (module docstring) and return its folder.
 
@@ -218,6 +228,8 @@ def export_scan(
         ganhead_params: ``dict(scale, transl, pose, betas)``; default
             ``headprep.fit.ganhead_params.to_ganhead(fit_out, flame, scan)``.
         check_scan_frame: also check that the pkl's scale/transl map the scan into the frame.
+        flame_info: ``{"source", "name"}`` of the FLAME model, stored as the pkl's extra
+            ``flame`` key (plain strings; the reference reads only the four arrays).
 
     Raises:
         StageError: E681 / E682 / E683 (module docstring).
@@ -277,22 +289,30 @@ def export_scan(
         _write_rgba(folder / "multi_view_256" / f"{k:04d}_normal.png", normal[k], mask[k])
         _write_rgba(folder / "multi_view_256" / f"{k:04d}_rgb.png", rgb[k], mask[k])
 
+    record = dict(params)
+    if flame_info is not None:
+        record["flame"] = {"source": str(flame_info["source"]), "name": str(flame_info["name"])}
     with open(folder / f"{scan_id}_flame.pkl", "wb") as fh:  # plain numpy pickle (pandas.read_pickle)
-        pickle.dump(params, fh, protocol=4)
+        pickle.dump(record, fh, protocol=4)
     return folder
 
 
-def write_csv(out_dir, scan_ids, dataset: str = "faceverse", name: str = "faceverse.csv") -> Path:
+def write_csv(
+    out_dir, scan_ids, dataset: str = "faceverse", name: str = "faceverse.csv", flame_info: dict | None = None
+) -> Path:
     """GANHead's data list: header ``id,dataset``, one row per scan in the given order (the
-    row index is the scan's latent-code index). Written to a temporary sibling and renamed
-    over ``name`` (``os.replace``): a reader sees the old list or the new one, never half."""
+    row index is the scan's latent-code index); with ``flame_info`` two more columns,
+    ``flame_source`` and ``flame_model``, on every row (ignored by the reference). Written
+    to a temporary sibling and renamed over ``name`` (``os.replace``): a reader sees the old
+    list or the new one, never half."""
     from headprep.out_folder import write_text_atomic
 
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
-    writer.writerow(["id", "dataset"])
+    extra = [] if flame_info is None else [str(flame_info["source"]), str(flame_info["name"])]
+    writer.writerow(["id", "dataset"] + (["flame_source", "flame_model"] if extra else []))
     for sid in scan_ids:
-        writer.writerow([sid, dataset])
+        writer.writerow([sid, dataset, *extra])
     path = Path(out_dir) / name
     write_text_atomic(path, buf.getvalue())
     return path

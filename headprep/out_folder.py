@@ -2,7 +2,8 @@
 
 A folder headprep fills carries a marker file, ``.headprep-out``: JSON with ``made_by``
 (``"headprep"``), ``command`` (``"export ganhead"``, ``"demo"``), headprep's ``version`` and,
-for an export, ``scans`` (the scan folders headprep put there). :func:`claim` runs before a
+for an export, ``scans`` (the scan folders headprep put there) and ``files`` (the csvs and
+``export_info.json`` it wrote). :func:`claim` runs before a
 command writes anything:
 
 - a folder that does not exist is created (its parents too) and marked;
@@ -125,7 +126,7 @@ def claim(
                 "E906", f"{option} {out}: cannot create the folder ({exc})", f"give {option} a writable path"
             ) from exc
     try:
-        write_marker(out, command, **{k: v for k, v in prev.items() if k == "scans"})
+        write_marker(out, command, **{k: v for k, v in prev.items() if k in ("scans", "files")})
     except OSError as exc:
         raise HeadprepError(
             "E906",

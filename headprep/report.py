@@ -2,11 +2,14 @@
 
 The page, top to bottom:
 
+0. **FLAME notice**: when the seeded stand-in model made the fits (the config's
+   ``flame.source``, or the ``flame`` record of a fit's ``meta.json``), a banner says so.
 1. **Problems**: every failed stage of every scan (code, message, hint, traceback folded)
    and every fit that is implausible or flagged, linked to the scan's section.
-2. **Stage status**: per stage, how many scans are ok / failed / blocked (an upstream
-   stage failed) / stale (outputs exist for another config or code version) / missing.
-3. **Latest run**: the newest ``<cache>/runs/*.json`` summary (computed, cached, failed,
+2. **Stage status**: per stage, how many scans are ok / flagged (fit-flame) / failed /
+   blocked (an upstream stage failed) / stale (outputs exist for another config or code
+   version) / missing.
+3. **Latest run**: the newest ``<cache>/runs/*.json`` summary (computed, cached, failed, flagged,
    blocked, wall time per stage, failures).
 4. **Evaluation**: Table 2 of ``headprep evaluate`` (``<cache>/evaluation/evaluation.json``
    by default) with its units.
@@ -15,9 +18,11 @@ The page, top to bottom:
    the folder (generated / animated samples).
 6. **Scans**: per scan its stage chips, fit errors (landmark RMS, scan-to-model median /
    p90 on the face, face coverage; red beyond the ``fit_flame`` bounds of the config),
-   flags, warnings, failures, and the QA pictures ``qa_landmarks.png`` (landmark sheet),
-   ``qa_fit.png`` (fit heat map) and ``qa_sample.png`` (sample preview). Scans with
-   problems come first; ``max_scans`` caps the sections (the problem table lists all).
+   flags (a fit with ``plausible: false`` or any flag is *flagged*: its fit-flame chip
+   reads "flagged", never a green "ok", and its fit row is marked), warnings, failures,
+   and the QA pictures ``qa_landmarks.png`` (landmark sheet), ``qa_fit.png`` (fit heat
+   map) and ``qa_sample.png`` (sample preview). Scans with problems come first;
+   ``max_scans`` caps the sections (the problem table lists all).
 
 Outputs are found with the config's exact cache keys (as ``headprep status``), or with
 ``latest=True`` each scan's newest output of any key. Pictures are embedded (JPEG,
@@ -60,6 +65,8 @@ class ScanInfo:
     warnings: list[str] = field(default_factory=list)
     problems: list[str] = field(default_factory=list)  # quality problems (fit bounds, landmarks)
     level: str = "ok"  # ok | warn | bad
+    flags: list[str] = field(default_factory=list)  # runner.output_flags of the fit ([] = not flagged)
+    flame: dict | None = None  # the fit entry's meta.json "flame" record ({"source", "name"})
 
 
 def _read(path: Path) -> dict | None:
@@ -72,7 +79,7 @@ def _read(path: Path) -> dict | None:
 def collect_scan(cfg, manifest, cache: Cache, row, stages: list[str], latest: bool) -> ScanInfo:
     """Stage states, outputs and problems of one scan."""
     from headprep.infer.evaluate import latest_entry
-    from headprep.runner import stage_keys
+    from headprep.runner import output_flags, stage_keys
 
     info = ScanInfo(row.scan_id)
     keys: dict[str, str] = {}
@@ -99,9 +106,11 @@ def collect_scan(cfg, manifest, cache: Cache, row, stages: list[str], latest: bo
         elif entry is not None:
             info.status[s] = "ok"
             info.outputs[s] = _read(entry.path / "output.json") or {}
-            info.warnings += [
-                f"{s}: {w}" for w in (_read(entry.path / "meta.json") or {}).get("warnings", [])
-            ]
+            meta = _read(entry.path / "meta.json") or {}
+            info.warnings += [f"{s}: {w}" for w in meta.get("warnings", [])]
+            if s == "fit-flame":
+                info.flags = output_flags(s, info.outputs[s])
+                info.flame = meta.get("flame")
         elif upstream_bad:
             info.status[s] = "blocked"
         else:
@@ -150,6 +159,18 @@ def _judge(info: ScanInfo, cfg) -> None:
 # ---------------------------------------------------------------------------- sections
 
 
+def _flame_notice(cfg, scans: list[ScanInfo]) -> str:
+    """A banner when the seeded stand-in FLAME made (or, by the config, makes) the fits."""
+    names = sorted({s.flame.get("name") for s in scans if s.flame and s.flame.get("source") == "standin"})
+    if cfg.flame.source != "standin" and not names:
+        return ""
+    from headprep.flame.source import standin_notice
+
+    name = ", ".join(str(n) for n in names) or f"standin-seed{cfg.flame.standin_seed}"
+    text = standin_notice(cfg.flame, name).removeprefix("note: ")
+    return f'<p class="notice" id="flame-notice"><b>Stand-in FLAME.</b> {esc(text)}</p>'
+
+
 def _coded(f: dict) -> str:
     """``[code] message`` in red, then the hint."""
     return (
@@ -187,14 +208,22 @@ def _problems_section(scans: list[ScanInfo]) -> str:
     return "<h2>Problems</h2>" + table(["scan", "stage", "code", "what happened", "next step"], rows, classes)
 
 
+def chip_state(s: ScanInfo, stage: str) -> str:
+    """The state a scan's stage chip shows: its status, but "flagged" for a flagged fit."""
+    state = s.status.get(stage, "missing")
+    return "flagged" if stage == "fit-flame" and state == "ok" and s.flags else state
+
+
 def _status_section(scans: list[ScanInfo], stages: list[str]) -> str:
-    kinds = ("ok", "failed", "blocked", "stale", "missing")
+    kinds = ("ok", "flagged", "failed", "blocked", "stale", "missing")
     rows, classes = [], []
     for st in stages:
-        counts = {k: sum(s.status.get(st) == k for s in scans) for k in kinds}
+        counts = {k: sum(chip_state(s, st) == k for s in scans) for k in kinds}
         rows.append([esc(st), *(f'<td class="num">{counts[k]}</td>' for k in kinds)])
         classes.append(
-            "bad" if counts["failed"] else ("warn" if counts["blocked"] or counts["stale"] else "")
+            "bad"
+            if counts["failed"]
+            else ("warn" if counts["blocked"] or counts["stale"] or counts["flagged"] else "")
         )
     return f"<h2>Stage status ({len(scans)} scans)</h2>" + table(["stage", *kinds], rows, classes)
 
@@ -216,12 +245,13 @@ def _run_summary_section(cache_root: Path) -> str:
                         s.get("cached"),
                         len(s.get("failed", [])),
                         len(s.get("blocked", [])),
+                        len(s.get("flagged", {})),
                     )
                 ),
                 f'<td class="num">{num(s.get("wall_s"), 1)}</td>',
             ]
         )
-        classes.append("bad" if s.get("failed") else ("warn" if s.get("blocked") else ""))
+        classes.append("bad" if s.get("failed") else ("warn" if s.get("blocked") or s.get("flagged") else ""))
         fails += [
             f"<li>{esc(s.get('stage'))} / {esc(f.get('scan_id'))}: {_coded(f)}</li>"
             for f in s.get("failed", [])
@@ -231,7 +261,7 @@ def _run_summary_section(cache_root: Path) -> str:
         f"<h2>Latest run</h2><p class=meta><code>{esc(runs[-1])}</code>, config "
         f"{esc(data.get('config'))}, {when} ({len(runs)} run summaries)</p>"
     )
-    body = table(["stage", "computed", "cached", "failed", "blocked", "wall s"], rows, classes)
+    body = table(["stage", "computed", "cached", "failed", "blocked", "flagged", "wall s"], rows, classes)
     return head + body + (f"<ul>{''.join(fails)}</ul>" if fails else "")
 
 
@@ -275,7 +305,7 @@ def _scan_eval(rows: list[dict], recon: Path | None, images: Images, sid: str) -
 
 
 def _scan_section(s: ScanInfo, stages: list[str], images: Images, cfg, evaluation: dict) -> str:
-    chips = "".join(chip(f"{st}: {s.status.get(st)}", s.status.get(st, "missing")) for st in stages)
+    chips = "".join(chip(f"{st}: {chip_state(s, st)}", chip_state(s, st)) for st in stages)
     out = [
         f'<div class="scan {s.level}" id="scan-{esc(s.scan_id)}"><h3>{esc(s.scan_id)}</h3><div>{chips}</div>'
     ]
@@ -287,9 +317,24 @@ def _scan_section(s: ScanInfo, stages: list[str], images: Images, cfg, evaluatio
             cells.append(f'<td class="{cls}">{num(fit.get(key), 3 if key == "face_coverage" else 2)}</td>')
         plaus = '<td class="bad">no</td>' if not fit.get("plausible", True) else "<td>yes</td>"
         flags = ", ".join(fit.get("flags", [])) or "none"
-        cells += [plaus, f"<td>{esc(flags)}</td>", f"<td>{esc(fit.get('unit_source'))}</td>"]
-        heads = ["lmk RMS mm", "s2m median mm", "s2m p90 mm", "face coverage", "plausible", "flags", "unit"]
-        out.append(table(heads, [cells]))
+        flag_cls = "bad" if not fit.get("plausible", True) else ("warn" if s.flags else "")
+        cells += [
+            plaus,
+            f'<td class="{flag_cls}">{esc(flags)}</td>',
+            f"<td>{esc(fit.get('unit_source'))}</td>",
+        ]
+        cells.append('<td class="bad">flagged</td>' if s.flags else "<td>clean</td>")
+        heads = [
+            "lmk RMS mm",
+            "s2m median mm",
+            "s2m p90 mm",
+            "face coverage",
+            "plausible",
+            "flags",
+            "unit",
+            "fit",
+        ]
+        out.append(table(heads, [cells], ["flagged" if s.flags else ""]))
     lm = s.outputs.get("landmarks")
     if lm is not None:
         out.append(
@@ -343,12 +388,14 @@ def build_report(
     order = sorted(scans, key=lambda s: ({"bad": 0, "warn": 1, "ok": 2}[s.level], s.scan_id))
     n_bad = sum(s.level == "bad" for s in scans)
     n_warn = sum(s.level == "warn" for s in scans)
+    n_flagged = sum(bool(s.flags) for s in scans)
     hint = f"headprep evaluate --manifest {getattr(manifest, 'path', '')} --cache {cache_root}"
     body = [
         f"<h1>headprep report</h1><p class=meta>{time.strftime('%Y-%m-%d %H:%M:%S')} · manifest "
         f"<code>{esc(getattr(manifest, 'path', ''))}</code> · cache <code>{esc(cache_root)}</code> · config "
         f"{esc(cfg.name)} · {len(scans)} scans, <span class=err>{n_bad} with problems</span>, {n_warn} with "
-        f"warnings · outputs by {'latest' if latest else 'exact config keys'}</p>",
+        f"warnings, {n_flagged} flagged fits · outputs by {'latest' if latest else 'exact config keys'}</p>",
+        _flame_notice(cfg, scans),
         _problems_section(order),
         _status_section(scans, stages),
         _run_summary_section(cache_root),

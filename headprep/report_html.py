@@ -34,6 +34,10 @@ td.bad{background:#fde2e1;color:#a40000;font-weight:600} td.warn{background:#fff
 .chip.ok{background:#dff3e3;border-color:#7cbf8a} .chip.failed{background:#f8c9c6;border-color:#d0463c;
       color:#7a0d05;font-weight:600} .chip.blocked{background:#e4e4e4;color:#666}
 .chip.stale{background:#fff0c2;border-color:#d8b34a} .chip.missing{background:#fafafa;color:#888}
+.chip.flagged{background:#ffd9a8;border-color:#d07a1c;color:#6b3600;font-weight:600}
+tr.flagged td{background:#fff0e0}
+.notice{background:#fff4d6;border:1px solid #e0a800;border-left:6px solid #e0a800;padding:8px 12px;
+        border-radius:4px}
 .scan{background:#fff;border:1px solid #d5d8de;border-left:6px solid #7cbf8a;border-radius:4px;
       padding:10px 14px;margin:14px 0}
 .scan.bad{border-left-color:#d0463c} .scan.warn{border-left-color:#e0a800}

@@ -41,6 +41,7 @@ class TaskResult:
     seconds: float = 0.0
     error: dict | None = None
     warnings: list[str] = field(default_factory=list)
+    flags: list[str] = field(default_factory=list)  # quality flags of the output (fit-flame)
 
 
 @dataclass
@@ -53,6 +54,8 @@ class StageSummary:
     not_run: list[str] = field(default_factory=list)  # cancelled after a failure (no --keep-going)
     warnings: dict[str, list[str]] = field(default_factory=dict)
     wall_s: float = 0.0  # seconds spent in this stage, summed over its scans (workers run in parallel)
+    flagged: dict[str, list[str]] = field(default_factory=dict)  # scan id -> reasons (see output_flags)
+    flame: dict | None = None  # {"source", "name"} of the FLAME model, for stages that use FLAME
 
     @property
     def ok(self) -> bool:
@@ -106,6 +109,29 @@ def stage_keys(stage: str, row: ScanRow, cfg: PipelineConfig, root: Path) -> dic
 
     key_of(stage)
     return keys
+
+
+def output_flags(stage: str, output_json: dict) -> list[str]:
+    """The quality flags of a stage output (its ``output.json``): for ``fit-flame``,
+    ``"implausible"`` when ``plausible`` is false, then every entry of ``flags``; none for
+    the other stages. A scan with any is *flagged*: counted in the run summary, marked in
+    ``status`` and the report, left out of ``export ganhead`` unless ``--include-flagged``."""
+    if stage != "fit-flame":
+        return []
+    reasons = [] if output_json.get("plausible", True) else ["implausible"]
+    return reasons + [str(f) for f in output_json.get("flags", [])]
+
+
+def entry_flags(stage: str, entry_path: Path) -> list[str]:
+    """:func:`output_flags` of a cache entry (``[]`` when its ``output.json`` is unreadable)."""
+    if stage != "fit-flame":
+        return []
+    from headprep.artifacts import read_json
+
+    try:
+        return output_flags(stage, read_json(Path(entry_path) / "output.json"))
+    except (OSError, ValueError):
+        return []
 
 
 def scan_seed(base: int, scan_content: str, stage: str) -> np.random.Generator:
@@ -179,8 +205,9 @@ def _execute_stage(
     try:
         keys = stage_keys(stage, row, cfg, root)
         key = keys[stage]
-        if not force and cache.lookup(stage, sid, key) is not None:
-            return TaskResult(stage, sid, "cached", key, time.perf_counter() - t0)
+        if not force and (hit := cache.lookup(stage, sid, key)) is not None:
+            flags = entry_flags(stage, hit.path)
+            return TaskResult(stage, sid, "cached", key, time.perf_counter() - t0, flags=flags)
         spec = get_spec(stage)
         inputs = {}
         for up in spec.upstream:
@@ -203,9 +230,16 @@ def _execute_stage(
             "warnings": list(scan.warnings),
             "computed_on": compute_platform(),
         }
+        if flame is not None:  # which FLAME model made it (the key holds only its content hash)
+            meta["flame"] = {"source": cfg.flame.source, "name": flame.name}
         cache.write(stage, sid, key, out.save, meta, replace=force)  # --force: the fresh result replaces
         cache.clear_failure(stage, sid)
-        return TaskResult(stage, sid, "computed", key, time.perf_counter() - t0, warnings=list(scan.warnings))
+        flags = output_flags(
+            stage, {"plausible": getattr(out, "plausible", True), "flags": getattr(out, "flags", ())}
+        )
+        return TaskResult(
+            stage, sid, "computed", key, time.perf_counter() - t0, warnings=list(scan.warnings), flags=flags
+        )
     except HeadprepError as exc:
         err = exc.to_dict()
     except MemoryError:
@@ -353,6 +387,7 @@ def run_pipeline(
     keep_going: bool = False,
     progress=None,
     on_stage=None,
+    flame_info: dict | None = None,
 ) -> list[StageSummary]:
     """Run ``stages`` over ``rows``: one :class:`ChainTask` per scan (all its stages, in order,
     in one worker: no barrier between stages, the scan parsed once).
@@ -361,11 +396,19 @@ def run_pipeline(
     first failure cancels the chains that have not started (they count as ``not_run``;
     running chains finish). Summaries are in stage order, their lists in row order, whatever the
     executor or the order in which chains finish.
+
+    ``flame_info``: the ``{"source", "name"}`` of the config's FLAME model for the summaries
+    of FLAME-using stages, when the caller has it (the preflight checks); else it is
+    looked up here (loading the model in this process).
     """
     t0 = time.perf_counter()
     started = time.time()  # wall clock, compared with cache entries' mtimes (_died_chain)
     cfg_json = cfg.model_dump_json()
     summaries = {s: StageSummary(s) for s in stages}
+    uses_flame = {s: getattr(get_spec(s), "needs_flame", False) for s in stages}
+    info = (flame_info or _flame_info(cfg)) if any(uses_flame.values()) else None
+    for s in stages:
+        summaries[s].flame = info if uses_flame[s] else None
     chains = [ChainTask(tuple(stages), r, cfg_json, str(cache_root), str(manifest.root), force) for r in rows]
     bars = {s: progress.add_task(s, total=len(chains), rate="") for s in stages} if progress else {}
     stopped, n_done = False, 0
@@ -388,6 +431,8 @@ def run_pipeline(
                 summ.failed.append({"scan_id": res.scan_id, **(res.error or {})})
             if res.warnings:
                 summ.warnings[res.scan_id] = res.warnings
+            if res.flags:
+                summ.flagged[res.scan_id] = res.flags
             summ.wall_s += res.seconds
         for s in stages[len(got) :]:
             summaries[s].blocked.append(chain.row.scan_id)
@@ -404,7 +449,7 @@ def run_pipeline(
         if on_stage:
             on_stage(s)
     try:
-        write_summary(cache_root, out, cfg)
+        write_summary(cache_root, out, cfg, info)
     except OSError as exc:  # a read-only cache can still serve a fully cached run
         LOG.warning(
             "run summary not written (%s: %s); the results above are complete, only "
@@ -440,7 +485,8 @@ def _died_chain(chain: ChainTask, cfg: PipelineConfig, message: str, started: fl
                 before = (entry.path / META).stat().st_mtime < started
             except OSError:
                 before = False
-            out.append(TaskResult(stage, sid, "cached" if before else "computed", key))
+            flags = entry_flags(stage, entry.path)
+            out.append(TaskResult(stage, sid, "cached" if before else "computed", key, flags=flags))
             continue
         err = {
             "code": "E698",
@@ -452,14 +498,29 @@ def _died_chain(chain: ChainTask, cfg: PipelineConfig, message: str, started: fl
     return out
 
 
-def write_summary(cache_root: Path, summaries: list[StageSummary], cfg: PipelineConfig) -> Path:
+def _flame_info(cfg: PipelineConfig) -> dict:
+    """{"source", "name"} of the config's FLAME model for the run summary; a model that
+    cannot be loaded gives ``name: None`` and its error code (its stages failed with it)."""
+    from headprep.flame.source import flame_info
+
+    try:
+        return flame_info(cfg.flame, _flame(cfg.flame.model_dump_json()))
+    except HeadprepError as exc:
+        return {"source": cfg.flame.source, "name": None, "error": exc.code}
+
+
+def write_summary(
+    cache_root: Path, summaries: list[StageSummary], cfg: PipelineConfig, flame: dict | None = None
+) -> Path:
+    """``<cache>/runs/<stamp>.json``: the config's name, the FLAME model (``None`` when no
+    stage of the run uses FLAME) and every stage's summary."""
     d = Path(cache_root) / "runs"
     d.mkdir(parents=True, exist_ok=True)
     stamp = time.strftime("%Y%m%d-%H%M%S") + f"-{os.getpid()}"
     path = d / f"{stamp}.json"
     tmp = d / f".{stamp}.json.tmp"  # renamed into place: a full disk leaves no truncated summary
     try:
-        write_json(tmp, {"config": cfg.name, "stages": [asdict(s) for s in summaries]})
+        write_json(tmp, {"config": cfg.name, "flame": flame, "stages": [asdict(s) for s in summaries]})
         os.replace(tmp, path)
     finally:
         if os.path.lexists(tmp):
@@ -471,9 +532,17 @@ def write_summary(cache_root: Path, summaries: list[StageSummary], cfg: Pipeline
 
 
 def scan_status(
-    cfg: PipelineConfig, manifest: Manifest, cache_root: Path, rows: list[ScanRow], stages: list[str]
+    cfg: PipelineConfig,
+    manifest: Manifest,
+    cache_root: Path,
+    rows: list[ScanRow],
+    stages: list[str],
+    flagged: dict[str, list[str]] | None = None,
 ) -> dict[str, dict[str, str]]:
-    """stage -> scan_id -> cached | stale | failed | missing | error:<code>."""
+    """stage -> scan_id -> cached | stale | failed | missing | error:<code>.
+
+    ``flagged``: filled with scan id -> :func:`output_flags` of every cached output that
+    has any (in row order)."""
     cache = Cache(cache_root)
     out: dict[str, dict[str, str]] = {s: {} for s in stages}
     for r in rows:
@@ -485,8 +554,10 @@ def scan_status(
             continue
         for s in stages:
             k = keys.get(s)
-            if k and cache.lookup(s, r.scan_id, k):
+            if k and (hit := cache.lookup(s, r.scan_id, k)):
                 out[s][r.scan_id] = "cached"
+                if flagged is not None and (reasons := entry_flags(s, hit.path)):
+                    flagged.setdefault(r.scan_id, []).extend(reasons)
             elif (f := cache.failure(s, r.scan_id)) and f.get("key") == k:
                 out[s][r.scan_id] = f"failed:{f.get('code')}"
             elif cache.latest(s, r.scan_id):
@@ -501,7 +572,9 @@ __all__ = [
     "StageSummary",
     "ChainTask",
     "TaskResult",
+    "entry_flags",
     "execute_chain",
+    "output_flags",
     "run_pipeline",
     "scan_status",
     "select_rows",

@@ -14,6 +14,11 @@ licensed model: keep it out of repositories and shared data sets.
 
 :func:`flame_files_hash` gives the FLAME part of the cache keys of FLAME-using stages.
 
+Saying which model is in use: :func:`flame_info` is the ``{"source", "name"}`` record stamped
+into FLAME-using cache entries (``meta.json``), run summaries, the report and every exported
+file; :func:`standin_notice` is the one line every command that uses the stand-in prints at
+its start (on stderr), with how to switch to the real files.
+
 Codes: E501 (no folder / file), plus the loader's E502 / E503.
 """
 
@@ -107,6 +112,28 @@ def get_flame(cfg: FlameConfig) -> FlameModel:
             cache_dir=flame_cache_dir(),
         )
     return _FILES_MEMO[key]
+
+
+def flame_info(cfg: FlameConfig, model: FlameModel | None = None) -> dict[str, str]:
+    """``{"source": "standin" | "files", "name": <FlameModel.name>}`` of the model ``cfg``
+    selects (``model``: that model, when the caller has it; else :func:`get_flame`, memoised).
+
+    Raises:
+        FlameFileError: E501-E503 when ``source="files"`` and the files cannot be loaded.
+    """
+    model = model if model is not None else get_flame(cfg)
+    return {"source": cfg.source, "name": model.name}
+
+
+def standin_notice(cfg: FlameConfig, name: str | None = None) -> str:
+    """The one line that says the seeded stand-in is in use and how to use the real files."""
+    name = name or f"standin-seed{cfg.standin_seed}"
+    files = ", ".join(f for f in (cfg.model_file, cfg.embedding_file, cfg.masks_file) if f)
+    return (
+        f"note: FLAME is the seeded stand-in model {name!r}, not the real FLAME (fits are for tests and "
+        f'the demo only); for the real model set flame.source = "files" and flame.dir (or '
+        f"HEADPREP_FLAME_DIR) to a folder with {files} (README, 'FLAME files')"
+    )
 
 
 def flame_files_hash(cfg: FlameConfig) -> str:

@@ -506,7 +506,7 @@ def test_export_of_a_corrupt_entry_is_a_coded_error(demo_cache, tmp_path):
     (out_json,) = [p for p in (work / "sample").glob("*/*/output.json") if not p.parent.name.startswith(".")]
     out_json.write_text(out_json.read_text()[:20])
     args = ["--manifest", str(demo / "manifest.csv"), "--cache", str(work), "--config", "pipelines/demo.toml"]
-    res = run_cli("export", "ganhead", *args, "--out", str(tmp_path / "export"))
+    res = run_cli("export", "ganhead", *args, "--allow-standin", "--out", str(tmp_path / "export"))
     out = res.stdout + res.stderr
     assert res.returncode == 1, out
     assert "[E202]" in out and "Traceback" not in out

@@ -48,7 +48,7 @@ def test_the_coordinator_imports_no_heavy_libraries():
 
     code = (
         "import sys, headprep.cli, headprep.config, headprep.runner, headprep.executors\n"
-        "import headprep.report_text\n"
+        "import headprep.report_text, headprep.preflight\n"
         "print(sorted(m for m in ('torch', 'igl', 'dlib', 'trimesh', 'pyrender') if m in sys.modules))"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)

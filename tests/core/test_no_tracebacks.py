@@ -25,13 +25,21 @@ HERE = Path(__file__).resolve().parent
 LONG = "x" * 300  # one path component longer than any file system's NAME_MAX (255)
 
 
-def headprep(*args, fake: bool = False, fault: str | None = None, fault_root=None):
+def headprep(*args, fake: bool = False, fault: str | None = None, fault_root=None, after_preflight=False):
     """Run ``headprep ARGS`` in a subprocess; ``fake``: the fake stages of fs_faults;
-    ``fault``: one of fs_faults' file-system faults, installed under ``fault_root``."""
+    ``fault``: one of fs_faults' file-system faults, installed under ``fault_root`` (with
+    ``after_preflight``: once the up-front checks have passed, as when a disk turns
+    read-only or fills up during a run)."""
     code = ["import sys", f"sys.path.insert(0, {str(HERE)!r})", "import fs_faults"]
     if fake:
         code.append("fs_faults.use_fake_stages()")
-    if fault:
+    if fault and after_preflight:
+        code += [
+            "import headprep.preflight as P",
+            "_checks = P.preflight",
+            f"P.preflight = lambda *a, **k: (_checks(*a, **k), fs_faults.{fault}({str(fault_root)!r}))[0]",
+        ]
+    elif fault:
         code.append(f"fs_faults.{fault}({str(fault_root)!r})")
     code += [
         f"sys.argv = ['headprep', *{[str(a) for a in args]!r}]",
@@ -237,10 +245,25 @@ def test_read_only_cache_fully_cached_prints_the_summary_and_warns(data, tmp_pat
     assert len(list((cache / "runs").glob("*.json"))) == n_runs
 
 
-def test_read_only_cache_with_work_to_do_is_e203_per_scan(data, tmp_path):
+def test_read_only_cache_with_work_to_do_is_e203_up_front(data, tmp_path):
     cache = tmp_path / "cache"
     cache.mkdir()
     res = headprep(*run_args(data, cache, "--keep-going"), fake=True, fault="read_only", fault_root=cache)
+    assert_coded(res, "E203", 1, "cannot be written", "Read-only file system", str(cache), "outputs to write")
+    assert "render:" not in res.stdout  # refused by the preflight checks, before any scan ran
+    assert list(cache.iterdir()) == []
+
+
+def test_cache_turning_read_only_during_the_run_is_e203_per_scan(data, tmp_path):
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    res = headprep(
+        *run_args(data, cache, "--keep-going"),
+        fake=True,
+        fault="read_only",
+        fault_root=cache,
+        after_preflight=True,
+    )
     assert_coded(res, "E203", 1, "cannot write to the cache", "Read-only file system", str(cache))
     assert res.stdout.count("[E203]") == 2  # both scans, each named
     assert list(cache.iterdir()) == []

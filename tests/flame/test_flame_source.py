@@ -100,3 +100,18 @@ def test_absolute_model_file_with_other_files_in_dir(tmp_path, write_small_flame
     )
     model = get_flame(cfg)
     assert model.name.startswith("FLAME flame2023.pkl") and sorted(model.masks) == ["face", "scalp"]
+
+
+def test_flame_info_and_the_standin_notice(tmp_path, write_small_flame):
+    assert source.flame_info(FlameConfig(standin_seed=3)) == {"source": "standin", "name": "standin-seed3"}
+    write_small_flame(tmp_path)
+    cfg = FlameConfig(source="files", dir=str(tmp_path))
+    info = source.flame_info(cfg)
+    assert info["source"] == "files" and info["name"] == get_flame(cfg).name
+    with pytest.raises(FlameFileError) as e:
+        source.flame_info(FlameConfig(source="files", dir=str(tmp_path / "none")))
+    assert e.value.code == "E501"
+    text = source.standin_notice(FlameConfig(model_file="flame2023.pkl", masks_file=""))
+    assert "\n" not in text and "'standin-seed0'" in text and "flame2023.pkl" in text
+    assert "flame_static_embedding_68.pkl" in text and "FLAME_masks.pkl" not in text
+    assert 'flame.source = "files"' in text and "HEADPREP_FLAME_DIR" in text

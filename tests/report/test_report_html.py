@@ -186,3 +186,22 @@ def test_report_stale_outputs_and_latest_mode(fake_run, tmp_path):
     build_report(other, manifest, cache_root, select_rows(manifest), out)
     _parse(out)
     assert 'class="scan warn" id="scan-s0"' in out.read_text()
+
+
+def test_report_marks_flagged_fits_and_names_the_standin(fake_run, tmp_path):
+    """Issue 12: never a green "ok" beside "plausible: no"; the stand-in FLAME is announced."""
+    cfg, manifest, cache_root, _ = fake_run
+    out = tmp_path / "flags.html"
+    build_report(cfg, manifest, cache_root, select_rows(manifest), out)
+    _parse(out)
+    text = out.read_text()
+    s1 = text[text.index('id="scan-s1"') : text.index("</div></div>", text.index('id="scan-s1"'))]
+    s0 = text[text.index('id="scan-s0"') : text.index("</div></div>", text.index('id="scan-s0"'))]
+    assert '<span class="chip flagged">fit-flame: flagged</span>' in s1
+    assert "fit-flame: ok" not in s1 and '<td class="bad">no</td>' in s1
+    assert '<tr class="flagged">' in s1 and '<td class="bad">flagged</td>' in s1
+    assert '<span class="chip ok">fit-flame: ok</span>' in s0 and "<td>clean</td>" in s0
+    assert "1 flagged fits" in text
+    notice = text[text.index('id="flame-notice"') :].split("</p>")[0]
+    assert "Stand-in FLAME" in notice and "standin-seed0" in notice and "HEADPREP_FLAME_DIR" in notice
+    assert text.index('id="flame-notice"') < text.index("<h2>Problems</h2>")  # at the top

@@ -16,7 +16,7 @@ pytestmark = pytest.mark.slow
 def _export(manifest, cache, out, *extra):
     return run_cli(
         "export", "ganhead", "--config", "pipelines/demo.toml", "--manifest", str(manifest),
-        "--cache", str(cache), "--out", str(out), *extra,
+        "--cache", str(cache), "--out", str(out), "--allow-standin", *extra,
     )  # fmt: skip
 
 
@@ -52,13 +52,14 @@ def test_export_overwrite_then_reexport_leaves_no_stale_scan(demo2, reference_ca
     res = _export(demo2 / "manifest.csv", reference_cache, out, "--overwrite")
     assert res.returncode == 0, res.stdout + res.stderr
     assert (out / "faceverse.csv").read_text().splitlines() == [
-        "id,dataset",
-        "demo000,faceverse",
-        "demo001,faceverse",
+        "id,dataset,flame_source,flame_model",
+        "demo000,faceverse,standin,standin-seed0",
+        "demo001,faceverse,standin,standin-seed0",
     ]
     assert (out / "notes.txt").read_text() == "my notes"  # --overwrite replaces, never deletes
     marker = json.loads((out / MARKER).read_text())
     assert marker["command"] == "export ganhead" and marker["scans"] == ["demo000", "demo001"]
+    assert marker["files"] == ["export_info.json", "faceverse.csv"]
 
     (out / "demo000" / "stray.txt").write_text("from an older export")
     only0 = tmp_path / "only0.csv"  # the same dataset, one scan (its #root= line confirmed by --root)
@@ -68,9 +69,12 @@ def test_export_overwrite_then_reexport_leaves_no_stale_scan(demo2, reference_ca
     )
     res = _export(only0, reference_cache, out, "--root", str(demo2))  # no --overwrite: the folder is ours
     assert res.returncode == 0, res.stdout + res.stderr
-    assert _visible(out) == ["demo000", "faceverse.csv", "notes.txt"]
+    assert _visible(out) == ["demo000", "export_info.json", "faceverse.csv", "notes.txt"]
     assert not (out / "demo000" / "stray.txt").exists()  # the scan folder was replaced, not merged
-    assert (out / "faceverse.csv").read_text().splitlines() == ["id,dataset", "demo000,faceverse"]
+    assert (out / "faceverse.csv").read_text().splitlines() == [
+        "id,dataset,flame_source,flame_model",
+        "demo000,faceverse,standin,standin-seed0",
+    ]
     assert json.loads((out / MARKER).read_text())["scans"] == ["demo000"]
     assert not list(out.glob(f"{TEMP_PREFIX}*"))
 
@@ -97,16 +101,16 @@ def test_crash_mid_export_leaves_no_half_written_scan(demo2, reference_cache, tm
 
     monkeypatch.setattr(export_run, "write_scan_obj", dies_on_the_second_scan)
     with pytest.raises(RuntimeError, match="killed"):
-        export_run.export_ganhead(cfg, m, reference_cache, rows, out)
+        export_run.export_ganhead(cfg, m, reference_cache, rows, out, allow_standin=True)
     assert _visible(out) == ["demo000"]  # the first scan complete, no trace of the second, no csv
     assert (out / "demo000" / "demo000.obj").is_file()
     assert not list(out.glob(f"{TEMP_PREFIX}*"))
     # a process killed outright leaves its hidden temporary folder: the next export removes it
     (out / f"{TEMP_PREFIX}demo001-x" / "demo001").mkdir(parents=True)
     monkeypatch.setattr(export_run, "write_scan_obj", real)
-    done, failed = export_run.export_ganhead(cfg, m, reference_cache, rows, out)
-    assert done == ["demo000", "demo001"] and not failed
-    assert _visible(out) == ["demo000", "demo001", "faceverse.csv"]
+    res = export_run.export_ganhead(cfg, m, reference_cache, rows, out, allow_standin=True)
+    assert res.done == ["demo000", "demo001"] and not res.failed and not res.left_out
+    assert _visible(out) == ["demo000", "demo001", "export_info.json", "faceverse.csv"]
     assert not list(out.glob(f"{TEMP_PREFIX}*"))
 
 

@@ -205,3 +205,28 @@ def test_export_refuses_parameters_that_do_not_describe_the_fit(exported, toy_fl
     with pytest.raises(StageError) as e:
         export_scan(tmp_path, "x", out, c.fit, toy_flame, c.scan, {"pose": good["pose"]})
     assert e.value.code == "E682"
+
+
+def test_export_stamps_the_flame_model_where_the_reference_ignores_it(exported, toy_flame, tmp_path):
+    """The pkl gets an extra ``flame`` key and the csv two extra columns; read as the reference
+    does (``pandas.read_pickle`` = pickle; ``read_csv(dtype=str)`` then ``['id']`` only), the
+    four arrays and the ids are unchanged."""
+    c, out, root, _ = exported
+    info = {"source": "standin", "name": "standin-seed0"}
+    folder = export_scan(tmp_path, "scan_001", out, c.fit, toy_flame, c.scan, flame_info=info)
+    with open(folder / "scan_001_flame.pkl", "rb") as fh:
+        stamped = pickle.load(fh)
+    with open(root / "scan_001" / "scan_001_flame.pkl", "rb") as fh:
+        plain = pickle.load(fh)
+    assert stamped.pop("flame") == info and sorted(stamped) == sorted(plain)
+    for k in plain:
+        np.testing.assert_array_equal(stamped[k], plain[k])
+    for name in ("occupancy.npz", "surface.npz"):
+        assert (folder / name).read_bytes() == (root / "scan_001" / name).read_bytes()
+    path = write_csv(tmp_path, ["scan_001", "scan_000"], name="faceverse_val.csv", flame_info=info)
+    with open(path, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert [r["id"] for r in rows] == ["scan_001", "scan_000"]
+    assert rows[0] == {"id": "scan_001", "dataset": "faceverse", "flame_source": "standin",
+                       "flame_model": "standin-seed0"}  # fmt: skip
+    assert not any(line.startswith("#") for line in path.read_text().splitlines())
