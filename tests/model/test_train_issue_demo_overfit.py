@@ -31,10 +31,10 @@ Spread of this schedule, 5 training seeds (42, 1, 2, 3, 4) x {native AVX2 kernel
 geometric-init ball gives volumetric IoU 0.14-0.16, near-surface 0.59-0.60, skinning L1
 1.60); figures in benchmarks/RESULTS.md ("Demo overfit: spread over seeds and CPU kinds"):
 
-- volumetric IoU, worst scan of each run: 0.950-0.958 native, 0.951-0.952 portable (bar 0.9);
+- volumetric IoU, worst scan of each run: 0.950-0.958 native, 0.951-0.960 portable (bar 0.9);
 - near-surface IoU, worst scan of each run: 0.750-0.764 native, 0.753-0.769 portable
   (floor 0.70);
-- skinning L1 median: 0.028-0.053 native, 0.027-0.053 portable (bar 0.1).
+- skinning L1 median: 0.028-0.053 native, 0.027-0.056 portable (bar 0.1).
 
 The issue asks for IoU >= 0.9 and a median L1 <= 0.1: the test asserts both (volumetric
 IoU of every scan, median L1), plus a near-surface floor (set below the worst case measured
