@@ -22,7 +22,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from headprep.errors import InputError
-from headprep.scan import UNIT_TO_M
+from headprep.scan import UNIT_TO_M, path_inside
 
 COLUMNS = (
     "scan_id",
@@ -125,14 +125,6 @@ def safe_scan_id(text: str) -> str:
     return sid
 
 
-def _inside(path: Path, root: Path) -> bool:
-    try:
-        path.resolve().relative_to(root.resolve())
-    except (ValueError, OSError):
-        return False
-    return True
-
-
 def resolve_inside(root: Path, rel: str, scan_id: str) -> Path:
     p = Path(rel)
     hint = "manifest paths must be relative to the dataset root and stay inside it"
@@ -232,7 +224,7 @@ def _dataset_root(path: Path, root: str | Path | None, declared: Path | None) ->
     limit = Path(root) if root else path.parent
     if declared is None:
         return limit
-    if not _inside(declared, limit):
+    if not path_inside(declared, limit):
         what = f"--root {limit}" if root else f"the manifest's folder {limit}"
         raise InputError(
             "E111",
@@ -247,7 +239,7 @@ def manifest_root_note(out: str | Path, root: str | Path) -> str:
     """What to tell the user after writing a manifest for ``root`` at ``out``: '' when its
     ``#root=`` line works without --root (the root lies inside the manifest's folder)."""
     out, root = Path(out), Path(root)
-    if _inside(root, out.parent):
+    if path_inside(root, out.parent):
         return ""
     return (
         f"{out} lies outside the dataset root {root.resolve()}: pass --root {root.resolve()} "

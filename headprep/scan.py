@@ -266,7 +266,7 @@ def _attach_visuals(scan: Scan, mesh, path: Path, texture_path, inputs: ScanInpu
     image = None
     if texture_path is not None:
         tpath = Path(texture_path)
-        if not _inside(tpath, inputs.root):
+        if not path_inside(tpath, inputs.root):
             scan.warnings.append(f"texture {tpath} is outside the dataset root: not read")
         elif not tpath.is_file():
             scan.warnings.append(f"texture {tpath} not found: rendering untextured")
@@ -296,7 +296,8 @@ def _attach_visuals(scan: Scan, mesh, path: Path, texture_path, inputs: ScanInpu
             scan.vertex_colors = vc
 
 
-def _inside(path: Path, root: Path) -> bool:
+def path_inside(path: Path, root: Path) -> bool:
+    """Whether ``path`` (symlinks resolved) lies inside ``root``."""
     try:
         path.resolve().relative_to(root.resolve())
     except (ValueError, OSError):
@@ -564,7 +565,7 @@ def scan_inputs(
     refused = list(res.refused)
     if tex is not None:
         texture = Path(os.path.relpath(os.path.abspath(tex), res.parent)).as_posix()
-        if not _inside(tex, root):
+        if not path_inside(tex, root):
             refused.append(str(tex))
         elif not tex.is_file():
             res.absent.append(tex)
