@@ -439,18 +439,20 @@ def demo_cli(out: Annotated[Path, typer.Option("--out", help="output folder")] =
 
 
 @manifest_app.command("glob")
-def manifest_glob_cli(root: Path, pattern: str,
+def manifest_glob_cli(root: Path,
+                      pattern: Annotated[str, typer.Argument(help="glob below ROOT; only mesh files (OBJ, PLY, GLB, glTF, OFF, STL) are kept")] = "**/*",
                       out: Annotated[Path, typer.Option("--out", "-o", help="output CSV")] = Path("manifest.csv"),
-                      unit: Annotated[str, typer.Option("--unit", help="mm, cm or m")] = "m",
+                      unit: Annotated[str, typer.Option("--unit", help="auto (found from the face, the default), mm, cm, dm, m or in")] = "auto",
                       up: Annotated[str, typer.Option("--up", help="scan up axis, e.g. +y ('' = probe)")] = "",
                       forward: Annotated[str, typer.Option("--forward", help="scan forward axis")] = "",
                       no_hash: Annotated[bool, typer.Option("--no-hash", help="skip sha256")] = False) -> None:
-    """One row per file under ROOT matching PATTERN (e.g. '**/*.obj')."""
+    """One row per mesh file under ROOT matching PATTERN (default: every OBJ/PLY/GLB/glTF/OFF/STL below ROOT)."""
     from headprep.console import CONSOLE
     from headprep.manifest import glob_manifest, manifest_root_note, write_manifest
     try:
-        if unit not in ("mm", "cm", "m"):
-            raise HeadprepError("E902", f"--unit {unit!r}", "mm, cm or m")
+        from headprep.units import DECLARABLE
+        if unit not in DECLARABLE:
+            raise HeadprepError("E902", f"--unit {unit!r}", f"one of {', '.join(DECLARABLE)}")
         from headprep.pathcheck import check_out
         check_out(out, "file")
         m = glob_manifest(root, pattern, unit, not no_hash, up, forward)

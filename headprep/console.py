@@ -10,11 +10,18 @@ from rich.progress import (
     TimeRemainingColumn,
 )
 
+from headprep.progress import PlainProgress
+
 CONSOLE = Console(width=120, stderr=False)
 ERR_CONSOLE = Console(width=120, stderr=True)
 
 
-def stage_progress(console: Console = CONSOLE) -> Progress:
+def stage_progress(console: Console = CONSOLE) -> Progress | PlainProgress:
+    """Progress of the stage commands: rich bars on a terminal; elsewhere (a batch job's
+    log, a pipe) :class:`~headprep.progress.PlainProgress`: one plain line per finished
+    scan-stage and a heartbeat line, on the same stream (stdout for :data:`CONSOLE`)."""
+    if not console.is_terminal:
+        return PlainProgress(lambda: console.file)
     return Progress(
         TextColumn("[bold]{task.description}"),
         BarColumn(),
@@ -24,7 +31,6 @@ def stage_progress(console: Console = CONSOLE) -> Progress:
         TimeRemainingColumn(),
         console=console,
         transient=False,
-        disable=not console.is_terminal,
     )
 
 

@@ -22,7 +22,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from headprep.errors import InputError
-from headprep.scan import UNIT_TO_M, path_inside
+from headprep.scan import MESH_SUFFIXES, path_inside
+from headprep.units import DECLARABLE
 
 COLUMNS = (
     "scan_id",
@@ -42,6 +43,7 @@ SCAN_ID_MAX = 120  # characters; with the key folders, cache paths stay far belo
 _ID_CHARS = re.compile(r"[A-Za-z0-9_.\-]+")
 _SHA256 = re.compile(r"[0-9a-f]{64}")
 AXES = {f"{s}{a}" for s in "+-" for a in "xyz"}
+FACEVERSE_SUFFIXES = (".obj", ".ply", ".glb", ".gltf")
 FACEVERSE_EXCLUDED_SUBJECTS = ("101",)  # wears a hat; GANHead trains on 2,289 of 2,310 scans
 
 
@@ -53,7 +55,8 @@ class ScanRow:
         scan_id: unique id (file-system safe).
         subject / expression: dataset labels (FaceVerse ``NNN_EE``).
         mesh / texture: paths relative to the dataset root ('' = from the MTL).
-        unit: mm, cm or m.  split: train / val / test / exclude.
+        unit: mm, cm, dm, m, in, or auto (found from the face; the default).
+        split: train / val / test / exclude.
         sha256: of the mesh file ('' = not pinned; checked with the key, E113).  tags: ';'-separated.
         up / forward: scan axes such as +y / +z ('' = unknown; landmarks probes them).
     """
@@ -63,7 +66,7 @@ class ScanRow:
     subject: str = ""
     expression: str = ""
     texture: str = ""
-    unit: str = "m"
+    unit: str = "auto"
     split: str = "train"
     sha256: str = ""
     tags: str = ""
@@ -194,10 +197,12 @@ def read_manifest(path: str | Path, root: str | Path | None = None) -> Manifest:
             if sid in seen:
                 raise InputError("E112", f"manifest {path} line {i}: duplicate scan_id {sid!r}", "")
             seen.add(sid)
-            unit = rec.get("unit") or "m"
-            if unit not in UNIT_TO_M:
+            unit = rec.get("unit") or "auto"
+            if unit not in DECLARABLE:
                 raise InputError(
-                    "E112", f"manifest {path} line {i}: scan {sid!r} unit {unit!r}", "mm, cm or m"
+                    "E112",
+                    f"manifest {path} line {i}: scan {sid!r} unit {unit!r}",
+                    f"one of {', '.join(DECLARABLE)} (auto: found from the face; the default)",
                 )
             for ax in ("up", "forward"):
                 if rec.get(ax) and rec[ax] not in AXES:
@@ -271,14 +276,19 @@ def _sha(path: Path) -> str:
 
 
 def glob_manifest(
-    root: str | Path, pattern: str, unit: str = "m", hash_files: bool = True, up: str = "", forward: str = ""
+    root: str | Path,
+    pattern: str,
+    unit: str = "auto",
+    hash_files: bool = True,
+    up: str = "",
+    forward: str = "",
 ) -> Manifest:
     """One row per file matching ``pattern`` under ``root`` (scan_id = the relative path
     without suffix, '/' as '__', made safe by :func:`safe_scan_id`)."""
     root = Path(root)
     rows, seen = [], set()
     for p in sorted(root.glob(pattern)):
-        if not p.is_file():
+        if not p.is_file() or p.suffix.lower() not in MESH_SUFFIXES:
             continue
         rel = p.relative_to(root)
         sid = safe_scan_id(str(rel.with_suffix("")).replace("/", "__"))
@@ -303,12 +313,15 @@ def faceverse_manifest(root: str | Path, hash_files: bool = False) -> Manifest:
     """FaceVerse: ``<root>/<NNN_EE>/<NNN_EE>.obj`` (GANHead's layout) or ``<root>/NNN_EE.obj``.
 
     Subject 101 wears a hat: its rows get split ``exclude`` (GANHead leaves it out).
-    Units and axes are not documented by FaceVerse: unit is left at 'm' and axes empty, so
-    fit-flame's similarity step estimates the scale and landmarks probes the orientation.
+    Units and axes are not documented by FaceVerse: unit is ``auto`` (found from the face by
+    the landmarks stage, :mod:`headprep.units`) and axes are empty (render probes them).
+    Meshes: OBJ, PLY, GLB and glTF named ``NNN_EE``.
     """
     root = Path(root)
     rows, skipped, listed = [], [], {}
-    candidates = sorted(set(root.glob("*/*.obj")) | set(root.glob("*.obj")))
+    candidates = sorted(
+        {p for ext in FACEVERSE_SUFFIXES for p in (*root.glob(f"*/*{ext}"), *root.glob(f"*{ext}"))}
+    )
     for p in candidates:
         m = re.fullmatch(r"(\d{3})_(\d{2})", p.stem)
         if not m:
@@ -330,7 +343,7 @@ def faceverse_manifest(root: str | Path, hash_files: bool = False) -> Manifest:
                 subject=subject,
                 expression=expr,
                 texture=str(tex.relative_to(root)) if tex else "",
-                unit="m",
+                unit="auto",
                 split=split,
                 sha256=_sha(p) if hash_files else "",
                 tags=tags,

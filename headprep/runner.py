@@ -397,6 +397,10 @@ def run_pipeline(
     running chains finish). Summaries are in stage order, their lists in row order, whatever the
     executor or the order in which chains finish.
 
+    ``progress``: a ``rich.progress.Progress`` (bars on a terminal) or a
+    :class:`headprep.progress.PlainProgress` (plain lines elsewhere, each scan-stage's
+    :class:`TaskResult` passed to its ``task_result``), or None.
+
     ``flame_info``: the ``{"source", "name"}`` of the config's FLAME model for the summaries
     of FLAME-using stages, when the caller has it (the preflight checks); else it is
     looked up here (loading the model in this process).
@@ -410,12 +414,21 @@ def run_pipeline(
     for s in stages:
         summaries[s].flame = info if uses_flame[s] else None
     chains = [ChainTask(tuple(stages), r, cfg_json, str(cache_root), str(manifest.root), force) for r in rows]
-    bars = {s: progress.add_task(s, total=len(chains), rate="") for s in stages} if progress else {}
-    stopped, n_done = False, 0
+    # slots / left: for the plain lines outside a terminal (headprep.progress); rich keeps them unused
+    slots = getattr(executor, "workers", 1 if getattr(executor, "name", "") == "local" else None)
+    n = len(chains)
+    bars = {}
+    if progress:
+        bars = {s: progress.add_task(s, total=n, rate="", slots=slots, left=n) for s in stages}
+    on_result = getattr(progress, "task_result", None)  # one plain line per scan-stage
+    stopped, n_done, n_seen = False, 0, 0
     for chain, got in zip(chains, executor.map(execute_chain, chains)):
+        n_seen += 1
         if got is None:  # cancelled before it started
             for s in stages:
                 summaries[s].not_run.append(chain.row.scan_id)
+                if progress:
+                    progress.update(bars[s], left=n - n_seen)
             continue
         if isinstance(got, Died):
             got = _died_chain(chain, cfg, got.message, started)
@@ -434,13 +447,15 @@ def run_pipeline(
             if res.flags:
                 summ.flagged[res.scan_id] = res.flags
             summ.wall_s += res.seconds
+            if on_result:
+                on_result(res)
         for s in stages[len(got) :]:
             summaries[s].blocked.append(chain.row.scan_id)
         n_done += 1
         if progress:
             rate = f"{n_done / max(time.perf_counter() - t0, 1e-9):.2f} scans/s"
             for s in stages:
-                progress.update(bars[s], advance=1, rate=rate)
+                progress.update(bars[s], advance=1, rate=rate, left=n - n_seen)
         if failed and not keep_going and not stopped:
             stopped = True
             executor.cancel()

@@ -1,11 +1,14 @@
 """Raw scans: the :class:`Scan` container and its loader.
 
-A scan lives in its **scan frame**: the raw file's coordinates, in the unit the manifest
-states (``mm``, ``cm`` or ``m``; ``unit_to_m`` converts). Where the dataset adapter knows
-them, ``up`` and ``forward`` name the scan's axes (``"+y"``, ``"-z"``, ...); ``None`` means
-unknown (the landmarks stage then probes the candidates).
+A scan lives in its **scan frame**: the raw file's coordinates, in its unit: the one the
+manifest declares (``mm``, ``cm``, ``dm``, ``m``, ``in``) or ``auto``, found from the face by
+the landmarks stage (:mod:`headprep.units`; :meth:`Scan.with_unit`); ``unit_to_m``
+converts. Where the dataset adapter knows them, ``up`` and ``forward`` name the scan's
+axes (``"+y"``, ``"-z"``, ...); ``None`` means unknown (the render stage then probes them).
 
-Loading uses trimesh (OBJ+MTL+texture, PLY, GLB). Side files (MTL, textures, buffers) are
+Loading uses trimesh (OBJ+MTL+texture, PLY, GLB). A glTF / GLB scene is baked into one
+mesh in its world frame: each node's transform (rotation, scale, translation) is applied,
+so the scan frame is the frame viewers show. Side files (MTL, textures, buffers) are
 opened only through a resolver confined to the dataset root that records what it serves;
 the scan's content hash (:func:`scan_content_hash`) covers exactly those files.
 
@@ -24,11 +27,13 @@ from pathlib import Path
 
 import numpy as np
 
-from headprep.errors import InputError
+from headprep.errors import ContractError, InputError
+from headprep.units import DECLARABLE
+from headprep.units import UNIT_TO_M as _UNIT_TO_M
 
 LOG = logging.getLogger("headprep")
 
-UNIT_TO_M = {"m": 1.0, "cm": 0.01, "mm": 0.001}
+UNIT_TO_M = _UNIT_TO_M  # re-exported: m, dm, cm, mm, in
 MESH_SUFFIXES = (".obj", ".ply", ".glb", ".gltf", ".off", ".stl")
 
 
@@ -40,7 +45,10 @@ class Scan:
         scan_id: the manifest id.
         vertices: (N, 3) float64, scan frame, in ``unit``.
         faces: (F, 3) int64 vertex indices.
-        unit: ``"mm"``, ``"cm"`` or ``"m"``.
+        unit: ``"mm"``, ``"cm"``, ``"dm"``, ``"m"``, ``"in"``, ``"auto"`` (not declared: the
+            landmarks stage finds it, :mod:`headprep.units`) or ``"est"`` (an estimated scale).
+        m_per_unit: metres per scan unit once the unit was found (set by :meth:`with_unit`
+            with the landmarks stage's choice, kept in ``unit_choice``); None = from ``unit``.
         uv: (N, 2) float64 texture coordinates in [0, 1] (OpenGL convention, v up) or None.
         texture: (H, W, 3) uint8 RGB image, row 0 at the top, or None.
         vertex_colors: (N, 3) float64 in [0, 1] or None.
@@ -63,10 +71,35 @@ class Scan:
     source: str = ""
     warnings: list[str] = field(default_factory=list)
     files: list[str] = field(default_factory=list)
+    m_per_unit: float | None = None
+    unit_choice: object = None  # headprep.units.UnitChoice once the unit was found
+
+    @property
+    def unit_known(self) -> bool:
+        return self.m_per_unit is not None or self.unit in UNIT_TO_M
 
     @property
     def unit_to_m(self) -> float:
+        """Metres per scan unit (the found unit where it was found, else the declared one)."""
+        if self.m_per_unit is not None:
+            return float(self.m_per_unit)
+        if self.unit not in UNIT_TO_M:
+            raise ContractError(
+                f"[E303] scan {self.scan_id!r}: unit {self.unit!r} is not resolved yet "
+                "(it is found by the landmarks stage)",
+                "report it: a stage used the scan's metric size before the landmarks stage ran",
+                code="E303",
+            )
         return UNIT_TO_M[self.unit]
+
+    def with_unit(self, choice) -> Scan:
+        """A copy in the found unit (a :class:`headprep.units.UnitChoice`; same vertices:
+        only what a unit means changes)."""
+        import dataclasses
+
+        return dataclasses.replace(
+            self, unit=choice.unit, m_per_unit=float(choice.m_per_unit), unit_choice=choice
+        )
 
     @property
     def extent(self) -> float:
@@ -131,7 +164,7 @@ def load_scan(
     path: str | Path,
     *,
     scan_id: str | None = None,
-    unit: str = "m",
+    unit: str = "auto",
     texture_path: str | Path | None = None,
     up: str | None = None,
     forward: str | None = None,
@@ -148,7 +181,7 @@ def load_scan(
     Args:
         path: mesh file (OBJ with MTL and texture, PLY, GLB, ...).
         scan_id: the manifest id used in messages (defaults to the file stem).
-        unit: the scan's unit.
+        unit: the scan's declared unit, or ``"auto"``.
         texture_path: explicit texture image; overrides the MTL's ``map_Kd``.
         up, forward: known axes of the scan frame.
         allowed_root: the dataset root: no file outside it is read (default: the mesh's
@@ -164,8 +197,10 @@ def load_scan(
     path = Path(path)
     sid = scan_id or path.stem
     hint = "check the file, or drop the scan from the manifest"
-    if unit not in UNIT_TO_M:
-        raise InputError("E112", f"scan {sid!r}: unknown unit {unit!r}", "use mm, cm or m")
+    if unit not in DECLARABLE:
+        raise InputError(
+            "E112", f"scan {sid!r}: unknown unit {unit!r}", f"use one of {', '.join(DECLARABLE)}"
+        )
     if not path.is_file():
         raise _err("E101", sid, path, "mesh file not found", "fix the manifest's mesh path")
     if path.stat().st_size == 0:
@@ -184,7 +219,7 @@ def load_scan(
     except Exception as exc:  # trimesh raises many types on garbage
         raise _err("E103", sid, path, f"mesh file unreadable: {type(exc).__name__}: {exc}", hint) from exc
     if isinstance(loaded, trimesh.Scene):
-        geoms = [g for g in loaded.geometry.values() if isinstance(g, trimesh.Trimesh)]
+        geoms = _scene_meshes(loaded)
         if not geoms:
             raise _err("E103", sid, path, "file holds no triangle mesh", hint)
         loaded = geoms[0] if len(geoms) == 1 else trimesh.util.concatenate(geoms)
@@ -196,7 +231,7 @@ def load_scan(
         bad = int((~np.isfinite(vertices)).any(1).sum())
         raise _err("E104", sid, path, f"{bad} vertices have NaN or infinite coordinates", hint)
     far = float(np.abs(vertices).max()) if vertices.size else 0.0
-    if far * UNIT_TO_M[unit] > 1e6:  # 1000 km: no head scan; squares would overflow float32
+    if far * UNIT_TO_M.get(unit, 1.0) > 1e6:  # 1000 km: no head scan; squares would overflow float32
         what = f"coordinates up to {far:.3g} {unit}, beyond 1e6 m (float32 overflow)"
         raise _err("E104", sid, path, what, "check the manifest's unit, or re-export the scan")
     if faces.min() < 0 or faces.max() >= len(vertices):
@@ -222,6 +257,39 @@ def load_scan(
         )
     _attach_visuals(scan, loaded, path, texture_path, inputs)
     return scan
+
+
+def _scene_meshes(scene) -> list:
+    """The triangle meshes of a loaded scene, each moved by its node's world transform (the
+    frame a viewer shows: a glTF node's rotation, scale and translation are baked in; a
+    geometry instanced by two nodes gives two meshes), in the order of ``scene.geometry``.
+    An identity transform (every OBJ / PLY scene) keeps the geometry as loaded; a
+    geometry no node references is kept as loaded. Like ``Scene.dump``, but in a fixed
+    order and without copying untransformed meshes; UVs, textures and vertex colours
+    travel with each copy (a mirroring transform flips the faces' winding, not the vertex
+    order)."""
+    import trimesh
+
+    graph = scene.graph
+    placed = set(graph.nodes_geometry)
+    nodes_of = graph.geometry_nodes
+    out = []
+    for name, geom in scene.geometry.items():
+        if not isinstance(geom, trimesh.Trimesh):
+            continue
+        nodes = [n for n in nodes_of.get(name, ()) if n in placed]
+        if not nodes:
+            out.append(geom)
+            continue
+        for node in nodes:
+            transform = np.asarray(graph[node][0], dtype=np.float64)
+            if np.array_equal(transform, np.eye(4)):
+                out.append(geom)
+            else:
+                moved = geom.copy()
+                moved.apply_transform(transform)
+                out.append(moved)
+    return out
 
 
 def _precheck_obj(path: Path, sid: str) -> None:

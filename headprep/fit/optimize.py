@@ -70,6 +70,7 @@ class Weights:
     w_eyes: float
     knee: float  # metres
     face_weight: float  # multiplier of s2m pairs on the FLAME 'face' region
+    w_scale: float = 0.0  # prior on log_scale^2 (the free scale relative to its estimate)
 
 
 @dataclass(frozen=True)
@@ -139,6 +140,7 @@ class Problem:
             ("jaw_pose", weights.w_jaw),
             ("leye_pose", weights.w_eyes),
             ("reye_pose", weights.w_eyes),
+            ("log_scale", weights.w_scale),
         ):
             self.base_prior[L.slices[name]] = wv
         self.prior_w = self.base_prior

@@ -45,25 +45,34 @@ IMPLAUSIBLE = (
 )
 
 
-def _choose_scale(cfg, s_est: float, unit_to_m: float) -> tuple[float | None, str]:
-    """The fixed scale (scan units per metre) and where it came from; None = estimate it."""
+def _choose_scale(cfg, s_est: float, scan) -> tuple[float, bool, str]:
+    """(scale in scan units per metre, free in the fit?, where it came from).
+
+    A free scale starts at (and, unless ``scale_mode = "estimate"``, is held near by
+    ``w_scale``) the returned value: the face-based estimate of the landmarks stage when it
+    found no common unit, else the mean-head alignment's ``s_est``."""
+    found = getattr(scan, "unit_choice", None)
     if cfg.scale_mode == "estimate":
-        return None, "estimated"
+        return s_est, True, "estimated"
     if cfg.scale_mode == "declared":
-        return 1.0 / unit_to_m, "declared"
+        return 1.0 / scan.unit_to_m, False, "declared"
+    if found is not None and found.source == "estimated":
+        return 1.0 / scan.unit_to_m, True, "estimated"
+    base = "snapped" if found is not None and found.source == "snapped" else "declared"
     tol = np.log1p(cfg.unit_tolerance)
-    if abs(np.log(s_est * unit_to_m)) <= tol:
-        return 1.0 / unit_to_m, "declared"
+    if abs(np.log(s_est * scan.unit_to_m)) <= tol:
+        return 1.0 / scan.unit_to_m, False, base
     best = min(UNITS, key=lambda u: abs(np.log(s_est * UNITS[u])))
     if abs(np.log(s_est * UNITS[best])) <= tol:
-        return 1.0 / UNITS[best], f"corrected:{best}"
-    return None, "estimated"
+        return 1.0 / UNITS[best], False, f"corrected:{best}"
+    return s_est, True, "estimated"
 
 
 def _align(
-    cfg, sid: str, src: np.ndarray, lmk3d: np.ndarray, valid: np.ndarray, spread: np.ndarray, unit_to_m: float
-) -> tuple[Similarity, np.ndarray, np.ndarray, str]:
-    """Similarity FLAME -> scan on the inner landmarks; returns (sim, used (68,), conf (68,), unit_source)."""
+    cfg, sid: str, src: np.ndarray, lmk3d: np.ndarray, valid: np.ndarray, spread: np.ndarray, scan
+) -> tuple[Similarity, np.ndarray, np.ndarray, str, bool]:
+    """Similarity FLAME -> scan on the inner landmarks; returns (sim, used (68,), conf (68,),
+    unit_source, scale free in the fit)."""
     use = valid.copy()
     use[:17] = False
     if use.sum() < cfg.min_landmarks:
@@ -86,12 +95,12 @@ def _align(
         )
     conf = 1.0 / (1.0 + (spread_mm / cfg.spread_mm) ** 2)
     est = robust_similarity(src[idx], lmk3d[idx], conf[idx], trim=cfg.align_trim, max_iter=cfg.align_max_iter)
-    s_fixed, source = _choose_scale(cfg, est.s, unit_to_m)
+    s_start, free, source = _choose_scale(cfg, est.s, scan)
     sim = (
         est
-        if s_fixed is None
+        if s_start == est.s
         else robust_similarity(
-            src[idx], lmk3d[idx], conf[idx], scale=s_fixed, trim=cfg.align_trim, max_iter=cfg.align_max_iter
+            src[idx], lmk3d[idx], conf[idx], scale=s_start, trim=cfg.align_trim, max_iter=cfg.align_max_iter
         )
     )
     rms_mm = sim.rms / sim.s * 1000.0
@@ -106,7 +115,7 @@ def _align(
         )
     used = np.zeros(68, dtype=bool)
     used[idx[sim.inliers]] = True
-    return sim, used, conf, source
+    return sim, used, conf, source, free
 
 
 def fit_scan(cfg, scan, lmk3d, valid, spread, flame, rng: np.random.Generator):
@@ -134,12 +143,13 @@ def fit_scan(cfg, scan, lmk3d, valid, spread, flame, rng: np.random.Generator):
     lmk_vid = faces[flame.lmk_faces]
     tmpl_lmk = np.einsum("lk,lkd->ld", flame.lmk_bary, flame.v_template[lmk_vid])
 
-    sim, used, conf, unit_source = _align(cfg, sid, tmpl_lmk, lmk3d, valid, spread, scan.unit_to_m)
-    flags = (
-        []
-        if unit_source == "declared"
-        else [f"unit_{unit_source}".replace("unit_estimated", "scale_estimated")]
-    )
+    sim, used, conf, unit_source, free_scale = _align(cfg, sid, tmpl_lmk, lmk3d, valid, spread, scan)
+    found = getattr(scan, "unit_choice", None)
+    flags = list(found.flags) if found is not None else []
+    if unit_source.startswith("corrected:"):
+        flags.append(f"unit_{unit_source}")
+    if unit_source == "estimated" and "scale_estimated" not in flags:
+        flags.append("scale_estimated")
     if (valid[INNER] & ~used[INNER]).sum() > valid[INNER].sum() / 3:
         flags.append("many_landmark_outliers")
     T0 = sim.inverse_matrix()
@@ -183,7 +193,7 @@ def fit_scan(cfg, scan, lmk3d, valid, spread, flame, rng: np.random.Generator):
         cloud = ScanCloud(cloud.points, -cloud.normals, cloud.tree)
         flags.append("scan_normals_flipped")
 
-    free = ("log_scale",) if unit_source == "estimated" else ()
+    free = ("log_scale",) if free_scale else ()
     rigid = ("global_orient", "transl") + free
     mid = rigid + ("betas", "expression", "neck_pose", "jaw_pose")
     plans = [
@@ -208,6 +218,7 @@ def fit_scan(cfg, scan, lmk3d, valid, spread, flame, rng: np.random.Generator):
         cfg.w_eyes,
         cfg.knee_mm / 1000.0,
         cfg.face_weight,
+        w_scale=0.0 if cfg.scale_mode == "estimate" else cfg.w_scale,
     )
     opts = SolverOptions(
         cfg.corr_every,
@@ -331,4 +342,6 @@ def fit_scan(cfg, scan, lmk3d, valid, spread, flame, rng: np.random.Generator):
         flags=tuple(flags),
         plausible=not any(f in IMPLAUSIBLE for f in flags),
         qa_image=qa,
+        scan_unit=scan.unit,
+        m_per_unit=scan.unit_to_m,
     )

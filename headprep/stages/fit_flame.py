@@ -69,8 +69,17 @@ class Config(StageConfig):
     max_align_rms_mm: float = _f(20.0, "mean-shape alignment RMS above this is not a face (E622)", gt=0)
     scale_mode: Literal["auto", "declared", "estimate"] = _f(
         "auto",
-        "'declared': trust scan.unit; 'estimate': Umeyama scale, free in the fit; 'auto': the "
-        "declared unit if Umeyama agrees, else the nearest common unit, else estimate",
+        "'auto': the unit the landmarks stage found (declared or snapped: the scale is fixed; "
+        "estimated: free, held near the estimate by w_scale), checked against the mean-head "
+        "alignment; 'declared': trust the unit as given; 'estimate': mean-head Umeyama scale, "
+        "free in the fit with no prior (trades off against the shape: for experiments)",
+    )
+    w_scale: float = _f(
+        1e-4,
+        "prior on log(scale / estimate)^2 when the scale is free (1e-4: a 5 % scale change "
+        "costs as much as a 10-sigma identity coefficient, so the shape cannot trade size "
+        "against it)",
+        ge=0,
     )
     unit_tolerance: float = _f(0.35, "relative scale disagreement still accepted as the same unit", gt=0)
     spread_mm: float = _f(5.0, "landmark confidence 1 / (1 + (spread / spread_mm)^2)", gt=0)
@@ -187,6 +196,8 @@ class Output:
     flags: tuple[str, ...]  # problems found (bounds exceeded, unit corrected, ...)
     plausible: bool  # no flag that marks the fit as untrustworthy
     qa_image: np.ndarray | None = None  # (H, W, 3) uint8 QA picture or None
+    scan_unit: str = ""  # the scan's unit as the landmarks stage found it ("" = not recorded)
+    m_per_unit: float = float("nan")  # metres per scan unit of that unit (NaN = not recorded)
 
     def __post_init__(self) -> None:
         def bad(what: str) -> ContractError:
@@ -250,7 +261,12 @@ class Output:
         save_npz(dir / "artifact.npz", {k: np.asarray(getattr(self, k)) for k in ARRAY_FIELDS})
         meta = {k: getattr(self, k) for k in SCALAR_FIELDS}
         meta.update(
-            flags=list(self.flags), iterations=list(self.iterations), version=self.VERSION, frames=FRAMES
+            flags=list(self.flags),
+            iterations=list(self.iterations),
+            version=self.VERSION,
+            frames=FRAMES,
+            scan_unit=self.scan_unit,
+            m_per_unit=self.m_per_unit if np.isfinite(self.m_per_unit) else None,
         )
         write_json(dir / "output.json", meta)
         for name, verts in (
@@ -280,6 +296,8 @@ class Output:
             flags=tuple(meta["flags"]),
             iterations=tuple(meta["iterations"]),
             qa_image=qa,
+            scan_unit=meta.get("scan_unit", ""),
+            m_per_unit=float("nan") if meta.get("m_per_unit") is None else float(meta["m_per_unit"]),
         )
 
 
@@ -294,6 +312,8 @@ def run(cfg: Config, inputs: dict[str, object], scan, *, rng: np.random.Generato
             "set [flame] in the config (source = 'files' or 'standin')",
         )
     lm = inputs["landmarks"]
+    if getattr(lm, "unit_choice", None) is not None:  # the unit the landmarks stage found
+        scan = scan.with_unit(lm.unit_choice)
     return fit_scan(cfg, scan, lm.lmk3d, lm.valid, lm.spread, flame, rng)
 
 

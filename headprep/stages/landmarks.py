@@ -10,8 +10,15 @@ iBUG order: 0-16 jaw line (dlib follows the 2D silhouette there: weak), 17-67 in
 Detection image: ``image = "auto"`` uses the unlit albedo when the scan has a texture or
 vertex colours and the lit render otherwise.
 
+Unit: the stage also finds the scan's unit (:mod:`headprep.units`): the outer eye corners
+lifted in every view give the inter-ocular distance in scan units, which against the
+human prior gives metres per unit; snapped to mm/cm/dm/m/in or kept as the estimate, and
+compared with the declared unit (``unit_source``, ``flags``). The lengths of the config
+(``*_m``) are converted with that unit, and every later stage works in it.
+
 Error codes:
     E611 no view has a face (names the scan and the views tried).
+    E615 ``unit = "auto"`` and no view lifted both outer eye corners (the unit cannot be found).
     E612 faces were found but no landmark ray hit the mesh where it faces the camera.
     E613 the render output does not belong to this scan (id or mesh size differ).
 """
@@ -26,7 +33,7 @@ from typing import ClassVar, Literal
 import numpy as np
 from pydantic import Field
 
-from headprep import face2d
+from headprep import face2d, units
 from headprep.artifacts import load_npz, read_json, save_npz, write_json
 from headprep.errors import ContractError, StageError
 from headprep.geometry.cameras import project
@@ -37,7 +44,7 @@ from headprep.stages import lift
 from headprep.stages.base import StageConfig, StageSpec
 
 LOG = logging.getLogger("headprep")
-STAGE_VERSION = 1
+STAGE_VERSION = 2  # 2: the unit is found here
 N_LMK = 68
 INNER = np.arange(17, 68)  # iBUG inner points (brows, nose, eyes, mouth)
 ORANGE = (240, 150, 30)
@@ -80,9 +87,9 @@ class Config(StageConfig):
 class Output:
     """68 landmarks of one scan: per-view 2D detections and the fused 3D points."""
 
-    VERSION: ClassVar[int] = 1
+    VERSION: ClassVar[int] = 2
     scan_id: str
-    unit: str  # the scan's unit; every length below is in it
+    unit: str  # the scan's unit as found (units.UnitChoice.unit); every length below is in it
     view_names: tuple[str, ...]  # V view names (from render)
     score: np.ndarray  # (V,) float64 dlib detector score of the kept box, NaN = no face
     detected: np.ndarray  # (V,) bool
@@ -99,6 +106,17 @@ class Output:
     qa_sheet: np.ndarray  # (H, W, 3) uint8 contact sheet (saved as qa_landmarks.png only)
     image_kind: str = "unlit"  # "lit" or "unlit": which render dlib saw
     warnings: tuple[str, ...] = ()
+    m_per_unit: float = float("nan")  # metres per scan unit (NaN: only in hand-made outputs)
+    unit_source: str = "declared"  # declared | snapped | estimated | unchecked (headprep.units)
+    declared_unit: str = ""  # the manifest's unit ("auto" when not declared)
+    unit_estimate: float = float("nan")  # metres per unit from the inter-ocular distance
+
+    @property
+    def unit_choice(self) -> units.UnitChoice:
+        m = self.m_per_unit if np.isfinite(self.m_per_unit) else UNIT_TO_M[self.unit]
+        return units.UnitChoice(
+            self.unit, float(m), self.unit_source, self.declared_unit or self.unit, self.unit_estimate
+        )
 
     _ARRAYS: ClassVar[tuple[str, ...]] = (
         "score",
@@ -172,6 +190,7 @@ class Output:
             {
                 "scan_id": self.scan_id,
                 "unit": self.unit,
+                "unit_choice": self.unit_choice.as_dict(),
                 "view_names": list(self.view_names),
                 "image_kind": self.image_kind,
                 "warnings": list(self.warnings),
@@ -193,9 +212,14 @@ class Output:
         dir = Path(dir)
         arrays = load_npz(dir / "artifact.npz")
         meta = read_json(dir / "output.json")
+        uc = meta["unit_choice"]
         return cls(
             scan_id=meta["scan_id"],
             unit=meta["unit"],
+            m_per_unit=float(uc["m_per_unit"]),
+            unit_source=uc["source"],
+            declared_unit=uc["declared"],
+            unit_estimate=float("nan") if uc["estimate"] is None else float(uc["estimate"]),
             view_names=tuple(meta["view_names"]),
             image_kind=meta["image_kind"],
             warnings=tuple(meta["warnings"]),
@@ -281,9 +305,10 @@ def run(
             "check the scan's up/forward axes and unit in the manifest (or let render probe them), "
             "and that the scan is a head with the face visible",
         )
-    to_units = 1.0 / UNIT_TO_M[scan.unit]
     caster = MeshRaycaster(scan.vertices, scan.faces)
-    depth = rend.depth.astype(np.float64) * to_units  # metres -> scan units
+    choice = find_unit(scan, caster, rend, pts2d, detected, cfg)
+    to_units = 1.0 / choice.m_per_unit
+    depth = rend.depth.astype(np.float64)  # scan units
     lifts = lift.lift_views(
         caster,
         rend.K,
@@ -312,6 +337,8 @@ def run(
             "check that the render output is of this scan's geometry (rerun render)",
         )
     warnings = []
+    if choice.flags:
+        warnings.append(f"{choice.describe()}: {', '.join(choice.flags)}")
     if (~fused.valid[INNER]).any():
         warnings.append(f"{int((~fused.valid[INNER]).sum())} inner landmarks could not be lifted")
     # Frame: green = view used by the fusion, orange = face found but unused, red = no face.
@@ -330,7 +357,7 @@ def run(
     )
     return Output(
         scan_id=scan.scan_id,
-        unit=scan.unit,
+        unit=choice.unit,
         view_names=tuple(rend.view_names),
         score=score,
         detected=detected,
@@ -347,7 +374,30 @@ def run(
         qa_sheet=sheet,
         image_kind="lit" if use_lit else "unlit",
         warnings=tuple(warnings),
+        m_per_unit=choice.m_per_unit,
+        unit_source=choice.source,
+        declared_unit=choice.declared,
+        unit_estimate=choice.estimate,
     )
+
+
+def find_unit(scan: Scan, caster, rend, pts2d, detected, cfg: Config) -> units.UnitChoice:
+    """The scan's unit from the outer eye corners lifted in every view (no hole test: that
+    needs the unit; the median over views absorbs a stray lift)."""
+    raw = lift.lift_views(caster, rend.K, rend.c2w, np.nan_to_num(pts2d), detected, cfg.max_angle_deg)
+    iod = units.iod_from_lifts(raw.points, raw.ok & detected[:, None])
+    declared = scan.unit if scan.unit in UNIT_TO_M else "auto"
+    choice = units.resolve(declared, iod)
+    if choice is None:
+        raise StageError(
+            "E615",
+            f"scan {scan.scan_id!r}{f' ({scan.source})' if scan.source else ''}: unit 'auto' but no view "
+            "lifted both outer eye corners (iBUG 36, 45), so the unit cannot be found",
+            "declare the unit in the manifest's unit column (mm, cm, dm, m or in), "
+            "and check the landmarks QA sheet",
+        )
+    LOG.info("landmarks %s: %s", scan.scan_id, choice.describe())
+    return choice
 
 
 SPEC = StageSpec(

@@ -3,18 +3,23 @@
 Views (defaults): yaw -30, -15, 0, +15, +30 deg about the scan's up axis at pitch 0, and
 pitch +15 / -15 deg at yaw 0 (positive yaw: camera towards the subject's left; positive
 pitch: camera above, looking down). Each view stores RGB (unlit albedo and head-lit),
-depth in metres, scan-frame normals, a coverage mask, per-pixel face id + barycentrics,
+depth in scan units, scan-frame normals, a coverage mask, per-pixel face id + barycentrics,
 the intrinsics ``K`` and the OpenCV camera-to-world (scan frame, scan units; see
 :mod:`headprep.geometry.cameras`).
 
 Framing: cameras look at the head along ``-forward`` with ``up`` up in the image. The head
-is the top ``head_height_m`` (converted to scan units with the scan's unit) of the scan
-along ``up``; the camera distance makes that region fill the frame (``margin``) at
-``fov_deg``. Orientation: the manifest's ``up`` / ``forward`` when the scan has them;
-otherwise every perpendicular pair of +-x/+-y/+-z axes (24) is rendered frontally at
-``probe_size`` px and the pair where dlib's face detector scores highest, among those
-where the nose points at the camera, is kept (``axes_source = "probe"``, scores in
-``output.json``).
+region is found from the scan's own geometry, never from its declared unit (a mm scan
+declared ``m`` frames like any other): it is the top part of the scan along ``up``,
+``head_height_per_width`` times the head's left-right width high (the width found where
+the crown has widened to the full head, :func:`head_region_height`), capped at the scan's
+span. The camera distance makes that region fill the frame (``margin``) at ``fov_deg``.
+Everything here is in scan units, depth too (the unit is found later, by the landmarks
+stage).
+
+Orientation: the manifest's ``up`` / ``forward`` when the scan has them; otherwise every
+perpendicular pair of +-x/+-y/+-z axes (24) is rendered frontally at ``probe_size`` px and
+the pair where dlib's face detector scores highest, among those where the nose points at
+the camera, is kept (``axes_source = "probe"``, scores in ``output.json``).
 
 Backends: see :mod:`headprep.render_backends` (``auto`` = pyrender when an OpenGL context
 can be made, else the embree ray caster).
@@ -44,8 +49,9 @@ from headprep.scan import Scan
 from headprep.stages.base import StageConfig, StageSpec
 
 LOG = logging.getLogger("headprep")
-STAGE_VERSION = 2
+STAGE_VERSION = 3  # 3: framing from the geometry, depth in scan units
 AXES = ("+x", "-x", "+y", "-y", "+z", "-z")
+HEAD_CAP_RATIO = 0.9  # the crown is the full head's width this far below the top (x width)
 
 
 class Config(StageConfig):
@@ -68,8 +74,12 @@ class Config(StageConfig):
     )
     fov_deg: float = Field(30.0, gt=5.0, lt=120.0, description="horizontal field of view (deg)")
     margin: float = Field(1.1, gt=0.5, description="frame half-width / half-size of the head region")
-    head_height_m: float = Field(
-        0.30, gt=0.0, description="the head region: top part of the scan along up (m)"
+    head_height_per_width: float = Field(
+        1.75,
+        gt=0.5,
+        le=10.0,
+        description="the head region: the top part of the scan along up, this multiple of the "
+        "head's left-right width high (about 0.30 m for a 0.17 m wide head)",
     )
     ambient: float = Field(0.35, ge=0.0, le=1.0, description="ambient share of the head-light shading")
     probe_size: int = Field(
@@ -90,7 +100,9 @@ class Output:
     unit: str  # the scan's unit ("mm", "cm", "m"): camera centres below are in it
     rgb_lit: np.ndarray  # (V, S, S, 3) uint8, albedo under the camera head-light
     rgb_unlit: np.ndarray  # (V, S, S, 3) uint8, albedo (texture / vertex colours / grey 0.7)
-    depth: np.ndarray  # (V, S, S) float32, camera-frame z in METRES of the face_id/bary point, 0 = background
+    depth: (
+        np.ndarray
+    )  # (V, S, S) float32, camera-frame z in SCAN UNITS of the face_id/bary point, 0 = background
     normal: np.ndarray  # (V, S, S, 3) float16 unit normals, scan frame, towards the camera; 0 = none
     mask: np.ndarray  # (V, S, S) bool, pixel covered by the scan (pyrender: GL coverage; a few
     #   silhouette pixels there have face_id -1 and the raster depth)
@@ -198,7 +210,7 @@ class Output:
             warnings=list(self.warnings),
             version=self.VERSION,
             frames={
-                "depth": "camera-frame z, metres",
+                "depth": "camera-frame z, scan units",
                 "normal": "scan frame",
                 "c2w": "OpenCV camera (x right, y down, z forward) to scan frame, scan units",
                 "K": "pixels, pixel centres at integer coordinates",
@@ -246,13 +258,30 @@ class Framing:
     forward: np.ndarray  # unit
 
 
+def head_region_height(height: np.ndarray, across: np.ndarray, ratio: float) -> float:
+    """Height (scan units, from the top) of the head region: ``ratio`` x the head's width
+    along ``across``, capped at the scan's span. The head's width is the width of the top
+    part at the first depth below the top that reaches 0.9 x that part's width (the crown
+    has then widened to the full head, ears included, and the shoulders are still far
+    below; depths above a fifth of the scan's span do not count, so that a stray vertex at the
+    top cannot end it). Scale-free: scaling the scan scales the result."""
+    order = np.argsort(-height, kind="stable")
+    h = height.max() - height[order]  # depth below the top, ascending
+    a = across[order]
+    width = np.maximum.accumulate(a) - np.minimum.accumulate(a)
+    ok = np.flatnonzero((h >= HEAD_CAP_RATIO * width) & (h >= 0.2 * h[-1]))
+    head_width = width[ok[0]] if len(ok) else width[-1]
+    return float(min(ratio * head_width, h[-1]))
+
+
 def frame_head(scan: Scan, up: str, forward: str, cfg: Config) -> Framing:
-    """Frame the head region (top ``head_height_m`` along up) so it fills the image."""
+    """Frame the head region (module docstring) so it fills the image."""
     u, f = axis_vector(up), axis_vector(forward)
     left = np.cross(u, f)
     v = scan.vertices
     height = v @ u
-    sel = height >= height.max() - cfg.head_height_m / scan.unit_to_m
+    region = head_region_height(height, v @ left, cfg.head_height_per_width)
+    sel = height >= height.max() - region
     p = v[sel]
     coords = np.stack([p @ left, p @ u, p @ f], axis=1)
     lo, hi = coords.min(0), coords.max(0)
@@ -382,7 +411,7 @@ def run(
             )
             backend.render(K[i], c2w[i], size, size, cfg.ambient, out=out)
             arrays["normal"][i] = normal32
-            arrays["depth"][i] = out.depth * scan.unit_to_m  # scan units -> metres
+            arrays["depth"][i] = out.depth  # scan units
     finally:
         backend.close()
     if not arrays["mask"].any():
@@ -390,7 +419,7 @@ def run(
             "E614",
             f"scan {scan.scan_id!r}{f' ({scan.source})' if scan.source else ''}: nothing visible in any of "
             f"the {len(views)} views",
-            "check the scan's unit and that the file holds the head",
+            "check that the file holds the head (render.head_height_per_width frames its top part)",
         )
     name = backend.name if backend.name == "embree" else f"pyrender:{rb.gl_platform()}"
     return Output(

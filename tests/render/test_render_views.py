@@ -28,8 +28,8 @@ def test_pixels_project_back_to_their_centres(head, head_render):
         pts = np.einsum("nk,nkd->nd", bary, scan.vertices[scan.faces[fid]])
         uv, z = project(out.K[v], out.c2w[v], pts)
         np.testing.assert_allclose(uv, np.stack([cols, rows], 1), rtol=0, atol=1e-2)
-        # depth is stored in metres (scan in mm); float32 storage
-        np.testing.assert_allclose(out.depth[v][rows, cols], z * 1e-3, rtol=0, atol=1e-6)
+        # depth is stored in scan units (here mm); float32 storage (~6e-5 mm at 1 m)
+        np.testing.assert_allclose(out.depth[v][rows, cols], z, rtol=0, atol=1e-3)
 
 
 def test_view_ring_geometry(head_render):
@@ -84,8 +84,8 @@ def test_framing_does_not_depend_on_the_unit(head_render, unit):
     np.testing.assert_allclose(out.K, head_render.K, rtol=0, atol=TOL.f64)
     np.testing.assert_allclose(out.c2w[:, :3, 3] * k, head_render.c2w[:, :3, 3], rtol=0, atol=1e-6)
     both = out.mask & head_render.mask
-    # metres either way (float32 storage; a few pixels on creases hit a neighbouring face)
-    np.testing.assert_allclose(out.depth[both], head_render.depth[both], rtol=0, atol=1e-5)
+    # scan units: the same in metres (float32 storage; a few pixels on creases hit a neighbouring face)
+    np.testing.assert_allclose(out.depth[both] * k * 1e-3, head_render.depth[both] * 1e-3, rtol=0, atol=1e-5)
     assert (out.mask != head_render.mask).mean() < 1e-4
 
 
@@ -98,7 +98,7 @@ def raster_vs_ray_depth(scan, ray_out) -> tuple[np.ndarray, float]:
     for v in range(len(ray_out.view_names)):
         buf = backend.render(ray_out.K[v], ray_out.c2w[v], size, size, 0.35)
         both = buf.mask & ray_out.mask[v]
-        diffs.append(np.abs(buf.raster_depth[both] * scan.unit_to_m - ray_out.depth[v][both]))
+        diffs.append(np.abs(buf.raster_depth[both] - ray_out.depth[v][both]) * scan.unit_to_m)
         xor.append((buf.mask ^ ray_out.mask[v]).mean())
     backend.close()
     return np.concatenate(diffs), float(np.mean(xor))
@@ -116,7 +116,7 @@ def test_backends_agree_on_depth(head, head_render):
     gl = render.run(render.Config(backend="pyrender"), {}, scan, rng=rng0())
     assert gl.backend.startswith("pyrender:") and ray.backend == "embree"
     both = gl.mask & ray.mask
-    out_diff = np.abs(gl.depth - ray.depth)[both].astype(np.float64)
+    out_diff = np.abs(gl.depth - ray.depth)[both].astype(np.float64) * scan.unit_to_m
     raster_diff, xor = raster_vs_ray_depth(scan, ray)
     p99 = np.percentile(raster_diff, 99)
     print(
