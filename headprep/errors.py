@@ -19,7 +19,7 @@ E114 manifest glob matched no file
 E201 upstream artifact missing         E202 cache artifact corrupt
 E203 cache folder unusable (a file, a name too long, not writable)
 E204 not enough free space for the cache (preflight estimate)
-E301 output contract violated
+E301 output contract violated        E303 scan unit used before it was found (a bug)
 E401 unknown config key                E402 bad config value / --set
 E501 FLAME file missing                E502 pickle refused (unsafe global)
 E503 FLAME file malformed

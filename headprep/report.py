@@ -1,32 +1,31 @@
-"""``headprep report``: one self-contained HTML page for a run, for people.
+"""``headprep report``: one self-contained HTML page for a run, for people doing data work.
 
 The page, top to bottom:
 
 0. **FLAME notice**: when the seeded stand-in model made the fits (the config's
    ``flame.source``, or the ``flame`` record of a fit's ``meta.json``), a banner says so.
-1. **Problems**: every failed stage of every scan (code, message, hint, traceback folded)
+1. **Scans** (the first screen): one row per scan, sortable (:mod:`headprep.report_scans`):
+   id, unit and its source, landmarks valid, fit errors, errors against the ground truth
+   where it is known (demo scans: ``<manifest folder>/ground_truth/<id>.npz``), flags and
+   status; flagged and failed rows are marked.
+2. **Problems**: every failed stage of every scan (code, message, hint, traceback folded)
    and every fit that is implausible or flagged, linked to the scan's section.
-2. **Stage status**: per stage, how many scans are ok / flagged (fit-flame) / failed /
-   blocked (an upstream stage failed) / stale (outputs exist for another config or code
-   version) / missing.
-3. **Latest run**: the newest ``<cache>/runs/*.json`` summary (computed, cached, failed, flagged,
-   blocked, wall time per stage, failures).
-4. **Evaluation**: Table 2 of ``headprep evaluate`` (``<cache>/evaluation/evaluation.json``
-   by default) with its units.
-5. **Training**: the newest run folder under ``--runs`` (or that folder itself): config
+3. **Scan details**: per scan its stage chips, failures, notes, and the labelled QA
+   pictures (landmark sheet with its colour legend, fit panel, sample preview; a scan whose
+   landmarks did not come out shows its render sheet), then its fit numbers and evaluation
+   rows. Scans with problems come first; ``max_scans`` caps the sections (the table lists all).
+4. **Training**: the newest run folder under ``--runs`` (or that folder itself): config
    name, dataset, checkpoints, the ``metrics.csv`` curves (inline SVG) and any PNGs under
    the folder (generated / animated samples).
-6. **Scans**: per scan its stage chips, fit errors (landmark RMS, scan-to-model median /
-   p90 on the face, face coverage; red beyond the ``fit_flame`` bounds of the config),
-   flags (a fit with ``plausible: false`` or any flag is *flagged*: its fit-flame chip
-   reads "flagged", never a green "ok", and its fit row is marked), warnings, failures,
-   and the QA pictures ``qa_landmarks.png`` (landmark sheet), ``qa_fit.png`` (fit heat
-   map) and ``qa_sample.png`` (sample preview). Scans with problems come first;
-   ``max_scans`` caps the sections (the problem table lists all).
+5. **Evaluation**: Table 2 of ``headprep evaluate`` (``<cache>/evaluation/evaluation.json``
+   by default) with its units.
+6. **Run details**: per stage how many scans are ok / flagged / failed / blocked / stale /
+   missing, and the newest ``<cache>/runs/*.json`` summary.
 
 Outputs are found with the config's exact cache keys (as ``headprep status``), or with
 ``latest=True`` each scan's newest output of any key. Pictures are embedded (JPEG,
-base64) or, with ``images="copy"``, copied to ``<page>_files/`` next to the page.
+base64) or, with ``images="copy"``, copied to ``<page>_files/`` next to the page. The page
+needs no external asset (the table sort is a small inline script).
 
 Error code: E761 the cache folder does not exist.
 """
@@ -36,124 +35,25 @@ from __future__ import annotations
 import json
 import logging
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 
-from headprep.artifacts import read_json
-from headprep.cache import Cache, Entry
+from headprep.cache import Cache
 from headprep.errors import HeadprepError
-from headprep.report_html import CSS, Images, chip, esc, num, table
+from headprep.report_collect import (  # noqa: F401 (re-exported: the report's data model)
+    FIT_BOUNDS,
+    TRUTH_DIR,
+    ScanInfo,
+    add_truth_errors,
+    chip_state,
+    collect_scan,
+    fit_cell_bad,
+)
+from headprep.report_collect import read_or_none as _read
+from headprep.report_html import CSS, SORT_JS, Images, esc, num, table
+from headprep.report_scans import coded, scan_section, scan_table
 from headprep.report_training import training_section
 
 LOG = logging.getLogger("headprep")
-QA_PICTURES = (
-    ("landmarks", "qa_landmarks.png", "landmark sheet"),
-    ("fit-flame", "qa_fit.png", "fit: scan / FLAME / overlay / scan-to-model heat map"),
-    ("sample", "qa_sample.png", "sample preview: views, normals, occupancy slice"),
-)
-
-
-@dataclass
-class ScanInfo:
-    """What the report knows about one scan."""
-
-    scan_id: str
-    status: dict[str, str] = field(default_factory=dict)  # stage -> ok|failed|blocked|stale|missing
-    failures: dict[str, dict] = field(default_factory=dict)  # stage -> failure.json / error dict
-    entries: dict[str, Entry | None] = field(default_factory=dict)
-    outputs: dict[str, dict] = field(default_factory=dict)  # stage -> output.json
-    warnings: list[str] = field(default_factory=list)
-    problems: list[str] = field(default_factory=list)  # quality problems (fit bounds, landmarks)
-    level: str = "ok"  # ok | warn | bad
-    flags: list[str] = field(default_factory=list)  # runner.output_flags of the fit ([] = not flagged)
-    flame: dict | None = None  # the fit entry's meta.json "flame" record ({"source", "name"})
-
-
-def _read(path: Path) -> dict | None:
-    try:
-        return read_json(path)
-    except (OSError, ValueError):
-        return None
-
-
-def collect_scan(cfg, manifest, cache: Cache, row, stages: list[str], latest: bool) -> ScanInfo:
-    """Stage states, outputs and problems of one scan."""
-    from headprep.infer.evaluate import latest_entry
-    from headprep.runner import output_flags, stage_keys
-
-    info = ScanInfo(row.scan_id)
-    keys: dict[str, str] = {}
-    if not latest:
-        try:
-            keys = stage_keys(stages[-1], row, cfg, manifest.root)
-        except HeadprepError as exc:
-            for s in stages:
-                info.status[s] = "failed"
-            info.failures[stages[0]] = exc.to_dict()
-            info.level = "bad"
-            return info
-    for s in stages:
-        entry = latest_entry(cache, s, row.scan_id) if latest else cache.lookup(s, row.scan_id, keys[s])
-        fail = cache.failure(s, row.scan_id)
-        if latest and fail and entry is not None:  # a failure newer than the output wins
-            fail = fail if fail.get("time", 0) > (entry.path / "meta.json").stat().st_mtime else None
-        elif not latest and fail and fail.get("key") != keys[s]:
-            fail = None
-        info.entries[s] = entry
-        upstream_bad = any(info.status.get(u) in ("failed", "blocked") for u in stages[: stages.index(s)])
-        if fail is not None and (entry is None or latest):
-            info.status[s], info.failures[s] = "failed", fail
-        elif entry is not None:
-            info.status[s] = "ok"
-            info.outputs[s] = _read(entry.path / "output.json") or {}
-            meta = _read(entry.path / "meta.json") or {}
-            info.warnings += [f"{s}: {w}" for w in meta.get("warnings", [])]
-            if s == "fit-flame":
-                info.flags = output_flags(s, info.outputs[s])
-                info.flame = meta.get("flame")
-        elif upstream_bad:
-            info.status[s] = "blocked"
-        else:
-            info.status[s] = "stale" if latest_entry(cache, s, row.scan_id) else "missing"
-    _judge(info, cfg)
-    return info
-
-
-FIT_BOUNDS = (  # output.json field, config bound, direction, label
-    ("lmk_rms_mm", "max_lmk_rms_mm", "max", "landmark RMS"),
-    ("s2m_median_mm", "max_s2m_median_mm", "max", "scan-to-model median"),
-    ("s2m_p90_mm", "max_s2m_p90_mm", "max", "scan-to-model p90"),
-    ("face_coverage", "min_face_coverage", "min", "face coverage"),
-)
-
-
-def fit_cell_bad(fit: dict, cfg, name: str) -> bool:
-    """True when a fit error lies beyond the config's ``fit_flame`` bound (or is not finite)."""
-    for key, bound, how, _ in FIT_BOUNDS:
-        if key == name:
-            v, b = fit.get(key), getattr(cfg.fit_flame, bound)
-            if not isinstance(v, int | float) or v != v:
-                return True
-            return v > b if how == "max" else v < b
-    return False
-
-
-def _judge(info: ScanInfo, cfg) -> None:
-    fit = info.outputs.get("fit-flame")
-    if fit is not None:
-        for key, bound, how, label in FIT_BOUNDS:
-            if fit_cell_bad(fit, cfg, key):
-                lim = getattr(cfg.fit_flame, bound)
-                info.problems.append(f"fit: {label} {num(fit.get(key))} beyond the bound ({how} {lim})")
-        if not fit.get("plausible", True):
-            info.problems.append("fit: marked implausible by fit-flame")
-    lm = info.outputs.get("landmarks")
-    if lm is not None and lm.get("n_valid", 68) < 51:
-        info.problems.append(f"landmarks: only {lm.get('n_valid')} of 68 points valid")
-    if info.failures or (fit is not None and (not fit.get("plausible", True) or info.problems)):
-        info.level = "bad"
-    elif info.problems or (fit or {}).get("flags") or info.warnings or "stale" in info.status.values():
-        info.level = "warn"
 
 
 # ---------------------------------------------------------------------------- sections
@@ -169,14 +69,6 @@ def _flame_notice(cfg, scans: list[ScanInfo]) -> str:
     name = ", ".join(str(n) for n in names) or f"standin-seed{cfg.flame.standin_seed}"
     text = standin_notice(cfg.flame, name).removeprefix("note: ")
     return f'<p class="notice" id="flame-notice"><b>Stand-in FLAME.</b> {esc(text)}</p>'
-
-
-def _coded(f: dict) -> str:
-    """``[code] message`` in red, then the hint."""
-    return (
-        f'<span class="err">[{esc(f.get("code"))}] {esc(f.get("message"))}</span> '
-        f'<span class="hint">hint: {esc(f.get("hint"))}</span>'
-    )
 
 
 def _problems_section(scans: list[ScanInfo]) -> str:
@@ -206,12 +98,6 @@ def _problems_section(scans: list[ScanInfo]) -> str:
     if not rows:
         return "<h2>Problems</h2><p>None: every scan passed every stage that ran, no fit is flagged.</p>"
     return "<h2>Problems</h2>" + table(["scan", "stage", "code", "what happened", "next step"], rows, classes)
-
-
-def chip_state(s: ScanInfo, stage: str) -> str:
-    """The state a scan's stage chip shows: its status, but "flagged" for a flagged fit."""
-    state = s.status.get(stage, "missing")
-    return "flagged" if stage == "fit-flame" and state == "ok" and s.flags else state
 
 
 def _status_section(scans: list[ScanInfo], stages: list[str]) -> str:
@@ -253,7 +139,7 @@ def _run_summary_section(cache_root: Path) -> str:
         )
         classes.append("bad" if s.get("failed") else ("warn" if s.get("blocked") or s.get("flagged") else ""))
         fails += [
-            f"<li>{esc(s.get('stage'))} / {esc(f.get('scan_id'))}: {_coded(f)}</li>"
+            f"<li>{esc(s.get('stage'))} / {esc(f.get('scan_id'))}: {coded(f)}</li>"
             for f in s.get("failed", [])
         ]
     when = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(runs[-1].stat().st_mtime))
@@ -284,80 +170,6 @@ def _evaluation_section(eval_json: Path | None, hint_cmd: str) -> str:
     return f"{head}{body}<ul>{units}{notes}</ul>"
 
 
-def _scan_eval(rows: list[dict], recon: Path | None, images: Images, sid: str) -> tuple[str, str]:
-    """(table of the scan's evaluation rows, fit-scan picture figure) for a scan section."""
-    from headprep.infer.metrics import EvalFrame
-
-    fr, cells = EvalFrame(), []
-    mm = lambda v: None if v is None else fr.to_mm(v)  # noqa: E731 (JSON null = not applicable)
-    for r in rows:
-        vals = [mm(r["full"]["chamfer"]), mm(r["face"]["chamfer"])]
-        vals += [r[g][k] for k in ("fscore", "color") for g in ("full", "face")]
-        cells.append([esc(r["method"]), *(f'<td class="num">{num(v)}</td>' for v in vals)])
-    heads = ["method", "Chamfer full mm", "face mm", "F-score full %", "face %", "colour full", "face"]
-    tab = table(heads, cells) if cells else ""
-    pic = ""
-    if recon is not None and (recon / sid / "posed_front.png").is_file():
-        pic = images.tag(
-            recon / sid / "posed_front.png", "fit-scan: model fitted to this scan", f"{sid}_fitscan.png"
-        )
-    return tab, pic
-
-
-def _scan_section(s: ScanInfo, stages: list[str], images: Images, cfg, evaluation: dict) -> str:
-    chips = "".join(chip(f"{st}: {chip_state(s, st)}", chip_state(s, st)) for st in stages)
-    out = [
-        f'<div class="scan {s.level}" id="scan-{esc(s.scan_id)}"><h3>{esc(s.scan_id)}</h3><div>{chips}</div>'
-    ]
-    fit = s.outputs.get("fit-flame")
-    if fit is not None:
-        cells = []
-        for key, *_ in FIT_BOUNDS:
-            cls = "num bad" if fit_cell_bad(fit, cfg, key) else "num"
-            cells.append(f'<td class="{cls}">{num(fit.get(key), 3 if key == "face_coverage" else 2)}</td>')
-        plaus = '<td class="bad">no</td>' if not fit.get("plausible", True) else "<td>yes</td>"
-        flags = ", ".join(fit.get("flags", [])) or "none"
-        flag_cls = "bad" if not fit.get("plausible", True) else ("warn" if s.flags else "")
-        cells += [
-            plaus,
-            f'<td class="{flag_cls}">{esc(flags)}</td>',
-            f"<td>{esc(fit.get('unit_source'))}</td>",
-        ]
-        cells.append('<td class="bad">flagged</td>' if s.flags else "<td>clean</td>")
-        heads = [
-            "lmk RMS mm",
-            "s2m median mm",
-            "s2m p90 mm",
-            "face coverage",
-            "plausible",
-            "flags",
-            "unit",
-            "fit",
-        ]
-        out.append(table(heads, [cells], ["flagged" if s.flags else ""]))
-    lm = s.outputs.get("landmarks")
-    if lm is not None:
-        out.append(
-            f"<p>landmarks: detected in {lm.get('n_detected')}/{len(lm.get('view_names', []))} views, "
-            f"{lm.get('n_valid')}/68 points valid ({esc(lm.get('image_kind'))} images)</p>"
-        )
-    for stage, f in s.failures.items():
-        out.append(f"<p>{esc(stage)} failed: {_coded(f)}</p>")
-    if s.problems or s.warnings:
-        out.append("<ul>" + "".join(f"<li>{esc(p)}</li>" for p in s.problems + s.warnings) + "</ul>")
-    rows = [r for r in evaluation.get("per_scan", []) if r.get("scan_id") == s.scan_id]
-    recon = Path(evaluation["recon_dir"]) if evaluation.get("recon_dir") else None
-    eval_table, fit_scan_pic = _scan_eval(rows, recon, images, s.scan_id)
-    out.append(eval_table)
-    figs = []
-    for stage, fname, caption in QA_PICTURES:
-        if stage in stages and s.status.get(stage) == "ok":
-            wide = "wide" if stage == "sample" else ""
-            figs.append(images.tag(s.entries[stage].path / fname, caption, f"{s.scan_id}_{fname}", wide))
-    out.append('<div class="qarow">' + "".join(figs) + fit_scan_pic + "</div></div>")
-    return "".join(out)
-
-
 def build_report(
     cfg,
     manifest,
@@ -370,8 +182,12 @@ def build_report(
     images: str = "embed",
     latest: bool = False,
     max_scans: int = 200,
+    truth_dir: Path | None = None,
 ) -> dict:
-    """Write the report page; returns counts (scans, problems, images, bytes)."""
+    """Write the report page; returns counts (scans, problems, images, bytes).
+
+    ``truth_dir`` holds ``<scan_id>.npz`` ground truth (default: ``ground_truth/`` beside
+    the manifest, where ``headprep demo`` writes it); scans with one get truth columns."""
     from headprep.stages import built_stages
 
     cache_root, out_html = Path(cache_root), Path(out_html)
@@ -385,28 +201,36 @@ def build_report(
     img = Images(images, out_html)
     eval_json = eval_json or cache_root / "evaluation" / "evaluation.json"
     evaluation = (_read(eval_json) if eval_json.is_file() else None) or {}
+    if truth_dir is None and getattr(manifest, "path", None):
+        truth_dir = Path(manifest.path).parent / TRUTH_DIR
+    if truth_dir is not None and Path(truth_dir).is_dir():
+        for s in scans:
+            add_truth_errors(cfg, s, Path(truth_dir))
     order = sorted(scans, key=lambda s: ({"bad": 0, "warn": 1, "ok": 2}[s.level], s.scan_id))
     n_bad = sum(s.level == "bad" for s in scans)
     n_warn = sum(s.level == "warn" for s in scans)
     n_flagged = sum(bool(s.flags) for s in scans)
     hint = f"headprep evaluate --manifest {getattr(manifest, 'path', '')} --cache {cache_root}"
+    bad = f"<span class=err>{n_bad} with problems</span>" if n_bad else "0 with problems"
     body = [
         f"<h1>headprep report</h1><p class=meta>{time.strftime('%Y-%m-%d %H:%M:%S')} · manifest "
         f"<code>{esc(getattr(manifest, 'path', ''))}</code> · cache <code>{esc(cache_root)}</code> · config "
-        f"{esc(cfg.name)} · {len(scans)} scans, <span class=err>{n_bad} with problems</span>, {n_warn} with "
-        f"warnings, {n_flagged} flagged fits · outputs by {'latest' if latest else 'exact config keys'}</p>",
+        f"{esc(cfg.name)} · {len(scans)} scans, {bad}, {n_warn} with warnings, {n_flagged} flagged "
+        f"fits · outputs by {'latest' if latest else 'exact config keys'}</p>",
         _flame_notice(cfg, scans),
+        scan_table(order, cfg, evaluation),
         _problems_section(order),
+        f"<h2>Scan details ({min(len(order), max_scans)} of {len(order)} shown, problems first)</h2>",
+        *(scan_section(s, stages, img, cfg, evaluation) for s in order[:max_scans]),
+        training_section(runs_dir, img),
+        _evaluation_section(eval_json, hint),
         _status_section(scans, stages),
         _run_summary_section(cache_root),
-        _evaluation_section(eval_json, hint),
-        training_section(runs_dir, img),
-        f"<h2>Scans ({min(len(order), max_scans)} of {len(order)} shown, problems first)</h2>",
-        *(_scan_section(s, stages, img, cfg, evaluation) for s in order[:max_scans]),
     ]
     page = (
         '<!DOCTYPE html><html lang="en"><head><meta charset="utf-8"><title>headprep report</title>'
-        f"<style>{CSS}</style></head><body><main>{''.join(body)}</main></body></html>"
+        f"<style>{CSS}</style></head><body><main>{''.join(body)}</main><script>{SORT_JS}</script>"
+        "</body></html>"
     )
     out_html.parent.mkdir(parents=True, exist_ok=True)
     out_html.write_text(page, encoding="utf-8")

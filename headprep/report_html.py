@@ -42,7 +42,7 @@ tr.flagged td{background:#fff0e0}
       padding:10px 14px;margin:14px 0}
 .scan.bad{border-left-color:#d0463c} .scan.warn{border-left-color:#e0a800}
 .err{color:#a40000;font-weight:600} .hint{color:#444;font-style:italic}
-figure{margin:8px 0} figcaption{font-size:12px;color:#555}
+figure{margin:8px 0} figcaption{font-size:12px;color:#555} figcaption code{word-break:break-all}
 img.qa{max-width:100%;border:1px solid #ccc;background:#222;cursor:zoom-in}
 .qarow{display:flex;flex-wrap:wrap;gap:10px;align-items:flex-start}
 .qarow figure{flex:1 1 40%;min-width:380px;max-width:49%} .qarow figure.wide{flex-basis:100%;max-width:100%}
@@ -51,6 +51,47 @@ img.qa{max-width:100%;border:1px solid #ccc;background:#222;cursor:zoom-in}
 .grid figure.big{max-width:100%}
 .missingimg{color:#888;font-size:12px;border:1px dashed #bbb;padding:8px;display:inline-block}
 code{background:#eef;padding:0 3px;border-radius:3px}
+table.sortable th{cursor:pointer;user-select:none} table.sortable th.group{cursor:default;
+    text-align:center;background:#dde2ea;font-weight:600} th .unit{font-weight:400;color:#555;font-size:11px}
+td.nowrap{white-space:nowrap}
+table.sortable th[aria-sort=ascending]::after{content:" \\25B2";font-size:10px}
+table.sortable th[aria-sort=descending]::after{content:" \\25BC";font-size:10px}
+tr.failed td{background:#fde2e1} tr.failed td.mark{color:#a40000;font-weight:700}
+tr.flagged td.mark{color:#9a4a00;font-weight:700} td.mark{text-align:center;white-space:nowrap}
+.legend{font-size:12px;color:#333;margin:4px 0 0;padding:0;list-style:none}
+.legend li{display:inline-block;margin:0 12px 2px 0}
+.sw{display:inline-block;width:11px;height:11px;border-radius:50%;vertical-align:-1px;margin-right:4px;
+    border:1px solid #555} .sw.frame{border-radius:0;background:#fff!important;border-width:3px}
+figcaption b{color:#1d1d1f} .nums{font-size:12px;color:#1d1d1f;margin:2px 0}
+"""
+
+# Click a header of a ``table.sortable`` to sort its body rows by that column (again: the
+# other way). A cell's ``data-v`` is its sort key (numbers compare as numbers); empty keys
+# sort last either way. No external assets: the page stays one file.
+SORT_JS = """
+document.querySelectorAll("table.sortable").forEach(function (t) {
+  var heads = t.tHead.rows[t.tHead.rows.length - 1].cells;
+  Array.prototype.forEach.call(heads, function (th, i) {
+    th.addEventListener("click", function () {
+      var asc = th.getAttribute("aria-sort") !== "ascending";
+      Array.prototype.forEach.call(heads, function (h) { h.removeAttribute("aria-sort"); });
+      th.setAttribute("aria-sort", asc ? "ascending" : "descending");
+      var body = t.tBodies[0], rows = Array.prototype.slice.call(body.rows);
+      var key = function (r) {
+        var c = r.cells[i], v = c.getAttribute("data-v");
+        return v === null ? c.textContent.trim() : v;
+      };
+      rows.sort(function (a, b) {
+        var x = key(a), y = key(b);
+        if (x === "" || y === "") { return (x === "") - (y === ""); }
+        var nx = Number(x), ny = Number(y);
+        var r = isNaN(nx) || isNaN(ny) ? x.localeCompare(y) : nx - ny;
+        return asc ? r : -r;
+      });
+      rows.forEach(function (r) { body.appendChild(r); });
+    });
+  });
+});
 """
 
 
@@ -98,9 +139,18 @@ class Images:
         self.files_dir = out_html.parent / f"{out_html.stem}_files"
         self.count = 0
 
-    def tag(self, path: Path | None, caption: str, name: str, cls: str = "", show_path: bool = True) -> str:
+    def tag(
+        self,
+        path: Path | None,
+        caption: str,
+        name: str,
+        cls: str = "",
+        show_path: bool = True,
+        extra_html: str = "",
+    ) -> str:
         """A ``<figure>`` with the picture (or a dashed note when it is absent); a click on
-        the picture toggles it to full width."""
+        the picture toggles it to full width. ``extra_html`` (legend, numbers; pre-rendered
+        HTML) follows the caption inside the ``<figcaption>``."""
         if path is None or not Path(path).is_file():
             return f'<figure><span class="missingimg">{esc(caption)}: not written</span></figure>'
         try:
@@ -112,7 +162,7 @@ class Images:
         return (
             f'<figure class="{esc(cls)}"><img class="qa" src="{src}" alt="{esc(caption)}" '
             "onclick=\"this.parentNode.classList.toggle('big')\">"
-            f"<figcaption>{esc(caption)}{where}</figcaption></figure>"
+            f"<figcaption>{esc(caption)}{where}{extra_html}</figcaption></figure>"
         )
 
     def _embed(self, path: Path) -> str:

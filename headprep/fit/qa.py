@@ -1,9 +1,16 @@
 """QA picture of a fit: the fitted FLAME mesh over the scan and an error heat map, front and
-side, drawn by an orthographic numpy z-buffer point splat (no OpenGL, deterministic).
+side, orthographic and deterministic (no OpenGL).
 
-Layout (two rows: front view from +z, side view from the subject's left, +x)::
+The fitted mesh is ray-cast with the project's embree caster
+(:class:`headprep.geometry.raycast.MeshRaycaster`, one ray per pixel centre), shaded with
+its interpolated vertex normals. The scan arrives as surface samples (the fit's points),
+so it is drawn by a numpy z-buffer point splat; the overlay is a depth test between the
+two (the nearer surface wins, the other shows through a quarter).
 
-    scan (grey) | fitted FLAME (blue) | overlay (nearest surface wins) | scan-to-model error
+Layout (two rows: front view from +z, side view from the subject's left, +x), with the
+column titles drawn into the top row::
+
+    scan (grey) | fitted FLAME (blue) | overlay (nearer wins) | scan-to-model error
 
 The heat map colours scan points by their distance to the fitted surface, 0 (dark blue) to
 ``vmax_mm`` (red); points the fit gated out (hair, shoulders, mouth interior) are grey.
@@ -13,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from headprep.fit.correspond import triangle_normals
+from headprep.geometry.mesh_sampling import vertex_normals
 
 # Camera rotations (rows: image right, image up, toward the viewer) in the FLAME frame.
 VIEWS = {
@@ -21,20 +28,10 @@ VIEWS = {
     "side": np.array([[0.0, 0.0, -1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]]),
 }
 LIGHT = np.array([0.3, 0.4, 1.0]) / np.linalg.norm([0.3, 0.4, 1.0])
-
-
-def surface_points(
-    V: np.ndarray, F: np.ndarray, n: int, rng: np.random.Generator
-) -> tuple[np.ndarray, np.ndarray]:
-    """``n`` area-uniform points on a mesh with their face normals."""
-    tri = V[F]
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    area = np.where(np.isfinite(area), area, 0.0)
-    fid = rng.choice(len(F), size=n, p=area / area.sum())
-    r1, r2 = rng.random(n), rng.random(n)
-    sq = np.sqrt(r1)
-    bary = np.stack([1 - sq, sq * (1 - r2), sq * r2], axis=1)
-    return np.einsum("nk,nkd->nd", bary, tri[fid]), triangle_normals(V, F)[fid]
+COLUMNS = ("scan", "FLAME fit", "overlay: nearer wins", "scan-to-model error")
+SCAN_GREY = (0.8, 0.8, 0.8)
+FLAME_BLUE = (0.35, 0.55, 0.95)
+SHOW_THROUGH = 0.25  # overlay: weight of the farther surface where both cover a pixel
 
 
 def heat(values: np.ndarray, vmax: float) -> np.ndarray:
@@ -47,12 +44,15 @@ def heat(values: np.ndarray, vmax: float) -> np.ndarray:
     return stops[i] * (1 - f) + stops[i + 1] * f
 
 
-def splat(points: np.ndarray, colors: np.ndarray, view: np.ndarray, size: int, box: tuple, radius: int = 1):
-    """Orthographic z-buffer splat -> (size, size, 3) float image (white background).
+def splat_depth(
+    points: np.ndarray, colors: np.ndarray, view: np.ndarray, size: int, box: tuple, radius: int = 1
+) -> tuple[np.ndarray, np.ndarray]:
+    """Orthographic z-buffer splat -> ((size, size, c) float image on white, (size, size)
+    depth toward the viewer, -inf where empty).
 
     Args:
         points: (n, 3) FLAME frame.
-        colors: (n, 3) in [0, 1].
+        colors: (n, c) in [0, 1]; c = 3, or 3 k for k pictures of the same points at once.
         view: (3, 3) rotation rows = image right, image up, toward the viewer.
         size: image side in pixels.
         box: (cx, cy, half) image-plane square to show.
@@ -63,7 +63,7 @@ def splat(points: np.ndarray, colors: np.ndarray, view: np.ndarray, size: int, b
     px = ((q[:, 0] - cx) / (2 * half) + 0.5) * size
     py = (0.5 - (q[:, 1] - cy) / (2 * half)) * size
     depth = q[:, 2]
-    img = np.ones((size * size, 3))
+    img = np.ones((size * size, colors.shape[1]))
     zbuf = np.full(size * size, -np.inf)
     fin = np.isfinite(depth) & np.isfinite(px) & np.isfinite(py)
     ix0 = np.floor(np.where(fin, px, -1e9)).astype(np.int64)
@@ -83,7 +83,47 @@ def splat(points: np.ndarray, colors: np.ndarray, view: np.ndarray, size: int, b
             better = d_l > zbuf[pix_l]
             zbuf[pix_l[better]] = d_l[better]
             img[pix_l[better]] = col_s[ok][last][better]
-    return img.reshape(size, size, 3)
+    return img.reshape(size, size, -1), zbuf.reshape(size, size)
+
+
+def splat(points: np.ndarray, colors: np.ndarray, view: np.ndarray, size: int, box: tuple, radius: int = 1):
+    """The image of :func:`splat_depth` alone."""
+    return splat_depth(points, colors, view, size, box, radius)[0]
+
+
+def raycast_mesh(
+    caster, vnormals: np.ndarray, view: np.ndarray, size: int, box: tuple, base
+) -> tuple[np.ndarray, np.ndarray]:
+    """Orthographic ray-cast picture of a mesh -> ((size, size, 3) shaded image on white,
+    (size, size) depth toward the viewer, -inf where no triangle is hit).
+
+    Pixel (row i, column j) casts one ray through its centre, image-plane point
+    ``(cx + half (2 (j + 0.5) / size - 1), cy + half (1 - 2 (i + 0.5) / size))``, along
+    ``-view[2]`` (the same pixel grid as :func:`splat_depth`).
+
+    Args:
+        caster: :class:`~headprep.geometry.raycast.MeshRaycaster` of the mesh (FLAME frame).
+        vnormals: (V, 3) unit vertex normals of the mesh.
+        view, size, box: as :func:`splat_depth`.
+        base: RGB in [0, 1] of the surface before shading.
+    """
+    cx, cy, half = box
+    k = (np.arange(size) + 0.5) / size
+    uu, vv = np.meshgrid(cx + (2 * k - 1) * half, cy + (1 - 2 * k) * half)  # (row, column)
+    q = caster.vertices @ view.T
+    z0 = float(q[:, 2].max()) + 1.0  # start every ray in front of the mesh
+    # 1. rays in the view frame q = (u, v, z0), d = -z; to the FLAME frame by p = view^T q
+    origins = np.stack([uu.ravel(), vv.ravel(), np.full(size * size, z0)], axis=1) @ view
+    hits = caster.cast(origins, np.broadcast_to(-view[2], origins.shape))
+    ok = hits.hit
+    # 2. interpolated vertex normals at the hits, two-sided Lambert under the head light
+    n = np.einsum("nk,nkd->nd", hits.bary[ok], vnormals[caster.faces[hits.face_id[ok]]])
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    img = np.ones((size * size, 3))
+    img[ok] = shade(n, view, base)
+    depth = np.full(size * size, -np.inf)
+    depth[ok] = z0 - hits.t[ok]
+    return img.reshape(size, size, 3), depth.reshape(size, size)
 
 
 def shade(normals: np.ndarray, view: np.ndarray, base) -> np.ndarray:
@@ -92,10 +132,13 @@ def shade(normals: np.ndarray, view: np.ndarray, base) -> np.ndarray:
     return np.clip(np.asarray(base)[None] * (0.25 + 0.75 * lam[:, None]), 0.0, 1.0)
 
 
-def _blend(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Half-transparent overlay of two panels (white = empty)."""
-    ea, eb = (a == 1.0).all(-1, keepdims=True), (b == 1.0).all(-1, keepdims=True)
-    return np.where(ea, b, np.where(eb, a, 0.5 * a + 0.5 * b))
+def _overlay(a: np.ndarray, za: np.ndarray, b: np.ndarray, zb: np.ndarray) -> np.ndarray:
+    """Depth-tested overlay of two panels: the nearer surface wins, the farther one shows
+    through by :data:`SHOW_THROUGH` (white = empty)."""
+    a_front = (za >= zb)[..., None]
+    near, far = np.where(a_front, a, b), np.where(a_front, b, a)
+    both = (np.isfinite(za) & np.isfinite(zb))[..., None]
+    return np.where(both, (1 - SHOW_THROUGH) * near + SHOW_THROUGH * far, near)
 
 
 def render_qa(
@@ -108,9 +151,9 @@ def render_qa(
     *,
     size: int = 256,
     vmax_mm: float = 5.0,
-    rng: np.random.Generator,
+    rng: np.random.Generator | None = None,
 ) -> np.ndarray:
-    """The QA image, (2 size, 4 size, 3) uint8.
+    """The QA image, (2 size, 4 size, 3) uint8; the same inputs give the same bytes.
 
     Args:
         scan_pts, scan_nrm: (n, 3) scan surface samples and normals, FLAME frame.
@@ -119,27 +162,42 @@ def render_qa(
         flame_V, flame_F: the fitted mesh, FLAME frame.
         size: panel side in pixels.
         vmax_mm: heat map top.
-        rng: sampler of the mesh surface points.
+        rng: unused (the mesh is ray-cast, not sampled); kept for the callers' signature.
     """
-    fpts, fnrm = surface_points(flame_V, flame_F, max(20000, 2 * size * size // 3), rng)
+    from headprep.geometry.raycast import MeshRaycaster
+
+    flame_V = np.asarray(flame_V, dtype=np.float64)
+    flame_F = np.asarray(flame_F, dtype=np.int64)
+    caster = MeshRaycaster(flame_V, flame_F)
+    vn = vertex_normals(flame_V, flame_F)
     rows = []
     for view in VIEWS.values():
         q = flame_V @ view.T
         lo, hi = q.min(0), q.max(0)
         box = ((lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, 0.6 * float(max(hi[0] - lo[0], hi[1] - lo[1])))
-        grey = shade(scan_nrm, view, (0.8, 0.8, 0.8))
-        blue = shade(fnrm, view, (0.35, 0.55, 0.95))
+        grey = shade(scan_nrm, view, SCAN_GREY)
         hot = np.where(kept[:, None], heat(err_mm, vmax_mm), 0.75) * (0.5 + 0.5 * grey)
-        scan_img, flame_img = splat(scan_pts, grey, view, size, box), splat(fpts, blue, view, size, box)
-        panels = [
-            scan_img,
-            flame_img,
-            _blend(scan_img, flame_img),
-            splat(scan_pts, np.clip(hot, 0, 1), view, size, box),
-        ]
+        both, scan_z = splat_depth(scan_pts, np.hstack([grey, np.clip(hot, 0, 1)]), view, size, box)
+        scan_img, hot_img = both[..., :3], both[..., 3:]
+        flame_img, flame_z = raycast_mesh(caster, vn, view, size, box, FLAME_BLUE)
+        panels = [scan_img, flame_img, _overlay(scan_img, scan_z, flame_img, flame_z), hot_img]
         rows.append(np.concatenate(panels, axis=1))
     img = (np.concatenate(rows, axis=0) * 255 + 0.5).astype(np.uint8)
-    return _colour_bar(img, x0=4 * size - 18, size=size, vmax_mm=vmax_mm)
+    img = _colour_bar(img, x0=4 * size - 18, size=size, vmax_mm=vmax_mm)
+    return _titles(img, size)
+
+
+def _titles(img: np.ndarray, size: int) -> np.ndarray:
+    """Column titles in the top row's corners and the view name in each row's first panel."""
+    from PIL import Image, ImageDraw
+
+    pil = Image.fromarray(img)
+    draw = ImageDraw.Draw(pil)
+    for c, title in enumerate(COLUMNS):
+        draw.text((c * size + 4, 3), title, fill=(0, 0, 0))
+    for r, name in enumerate(VIEWS):
+        draw.text((4, (r + 1) * size - 14), name, fill=(60, 60, 60))
+    return np.asarray(pil, dtype=np.uint8).copy()
 
 
 def _colour_bar(img: np.ndarray, x0: int, size: int, vmax_mm: float) -> np.ndarray:
@@ -147,10 +205,11 @@ def _colour_bar(img: np.ndarray, x0: int, size: int, vmax_mm: float) -> np.ndarr
     from PIL import Image, ImageDraw
 
     h = size // 3
+    top = 20  # below the column title
     bar = (heat(np.linspace(vmax_mm, 0.0, h), vmax_mm) * 255 + 0.5).astype(np.uint8)
-    img[8 : 8 + h, x0 : x0 + 8] = bar[:, None, :]
+    img[top : top + h, x0 : x0 + 8] = bar[:, None, :]
     pil = Image.fromarray(img)
     draw = ImageDraw.Draw(pil)
-    draw.text((x0 - 36, 4), f"{vmax_mm:g} mm", fill=(0, 0, 0))
-    draw.text((x0 - 10, 2 + h), "0", fill=(0, 0, 0))
+    draw.text((x0 - 36, top - 4), f"{vmax_mm:g} mm", fill=(0, 0, 0))
+    draw.text((x0 - 10, top - 6 + h), "0", fill=(0, 0, 0))
     return np.asarray(pil, dtype=np.uint8).copy()

@@ -41,6 +41,7 @@ class FakeScan:
     fail_code: str = "E611"
     stages: tuple[str, ...] = ("landmarks", "fit-flame", "sample")
     extra: dict = field(default_factory=dict)
+    landmarks_json: dict = field(default_factory=dict)  # merged into the landmarks output.json
 
 
 def head_points(flame, n: int = N_GT, seed: int = 7) -> tuple[np.ndarray, np.ndarray]:
@@ -156,6 +157,34 @@ def _sample(flame, spec: FakeScan):
     )
 
 
+def _render_files(sid: str):
+    """A render entry's files, as far as the report reads them: output.json, qa_render.png."""
+    from headprep.artifacts import write_json
+    from headprep.qa_images import write_png
+
+    def fill(d: Path) -> None:
+        names = ["yaw-30", "yaw+0", "yaw+30"]
+        meta = {"scan_id": sid, "unit": "mm", "up": "+y", "forward": "+z", "axes_source": "manifest",
+                "backend": "embree", "view_names": names, "color_source": "texture", "n_vertices": 8,
+                "n_faces": 12}  # fmt: skip
+        write_json(d / "output.json", meta)
+        write_png(d / "qa_render.png", _picture(32, 48, 5))
+
+    return fill
+
+
+def _with_json(save, extra: dict):
+    """``save(dir)`` and then ``extra`` merged into the ``output.json`` it wrote."""
+    from headprep.artifacts import read_json, write_json
+
+    def fill(d: Path) -> None:
+        save(d)
+        if extra:
+            write_json(d / "output.json", read_json(d / "output.json") | extra)
+
+    return fill
+
+
 def make_fake_cache(root: Path, flame, specs: list[FakeScan]):
     """Write a manifest, tiny scan files and the cached outputs / failures; returns
     (cfg, manifest, cache_root)."""
@@ -173,8 +202,12 @@ def make_fake_cache(root: Path, flame, specs: list[FakeScan]):
     manifest = read_manifest(root / "manifest.csv")
     cache_root = root / "cache"
     cache = Cache(cache_root)
-    builders = {"landmarks": lambda s: _landmarks(s.scan_id), "fit-flame": lambda s: _fit(flame, s),
-                "sample": lambda s: _sample(flame, s)}  # fmt: skip
+    builders = {
+        "render": lambda s: _render_files(s.scan_id),
+        "landmarks": lambda s: _with_json(_landmarks(s.scan_id).save, s.landmarks_json),
+        "fit-flame": lambda s: _fit(flame, s).save,
+        "sample": lambda s: _sample(flame, s).save,
+    }
     rows = {r.scan_id: r for r in manifest.rows}
     for spec in specs:
         row = rows[spec.scan_id]
@@ -185,5 +218,44 @@ def make_fake_cache(root: Path, flame, specs: list[FakeScan]):
                        "hint": "check qa_render.png; is the scan a head?"}  # fmt: skip
                 cache.record_failure(stage, spec.scan_id, keys[stage], err)
                 break
-            cache.write(stage, spec.scan_id, keys[stage], builders[stage](spec).save, {"warnings": []})
+            cache.write(stage, spec.scan_id, keys[stage], builders[stage](spec), {"warnings": []})
     return cfg, manifest, cache_root
+
+
+@pytest.fixture
+def fake_run(tmp_path, flame):
+    """Three scans (s0 clean, s1 flagged and implausible, s2 failed at landmarks after a
+    render), an evaluation with a fit-scan result for s0, and a training run folder; returns
+    (cfg, manifest, cache_root, runs folder)."""
+    from PIL import Image
+
+    from headprep.artifacts import save_npz
+    from headprep.infer.eval_tables import write_tables
+    from headprep.infer.evaluate import EvalSettings, evaluate
+    from headprep.runner import select_rows
+
+    specs = [
+        FakeScan("s0"),
+        FakeScan("s1", fit_rms_mm=12.0, plausible=False, flags=("landmark RMS 12.0 mm > 8.0",)),
+        FakeScan("s2", fail_stage="landmarks", fail_code="E611", stages=("render", "landmarks")),
+    ]
+    cfg, manifest, cache_root = make_fake_cache(tmp_path / "data", flame, specs)
+    recon = tmp_path / "recon" / "s0"  # a fit-scan result for s0: points + its picture
+    recon.mkdir(parents=True)
+    pts, cols = gt_points(flame, specs[0])
+    save_npz(recon / "recon.npz", {"points": pts + 0.01, "colors": cols})
+    Image.fromarray(np.full((16, 32, 3), 90, np.uint8)).save(recon / "posed_front.png")
+    rows = select_rows(manifest)
+    res = evaluate(cfg, manifest, cache_root, rows, EvalSettings(n_points=N_GT), recon.parent, flame)
+    write_tables(res, cache_root / "evaluation")
+    run = tmp_path / "runs" / "20260101-000000"
+    (run / "checkpoints").mkdir(parents=True)
+    (run / "checkpoints" / "last.pt").write_bytes(b"x" * 1000)
+    (run / "config.toml").write_text('name = "tiny"\n')
+    lines = ["step,epoch,loss,occ,iou"] + [
+        f"{s},{s // 10},{1.0 / (s + 1)},{0.5 / (s + 1)},{s / 50}" for s in range(50)
+    ]
+    (run / "metrics.csv").write_text("\n".join(lines) + "\n")
+    (run / "generate").mkdir()
+    Image.fromarray(np.full((20, 30, 3), 200, np.uint8)).save(run / "generate" / "head_000.png")
+    return cfg, manifest, cache_root, tmp_path / "runs"

@@ -5,16 +5,10 @@ import io
 import json
 from html.parser import HTMLParser
 
-import numpy as np
-import pytest
-from conftest import N_GT, FakeScan, gt_points, make_fake_cache
 from PIL import Image
 from typer.testing import CliRunner
 
-from headprep.artifacts import save_npz
 from headprep.cli import app
-from headprep.infer.eval_tables import write_tables
-from headprep.infer.evaluate import EvalSettings, evaluate
 from headprep.report import build_report
 from headprep.runner import select_rows
 
@@ -67,41 +61,19 @@ class StrictPage(HTMLParser):
         self.stack.pop()
 
 
-@pytest.fixture
-def fake_run(tmp_path, flame):
-    specs = [
-        FakeScan("s0"),
-        FakeScan("s1", fit_rms_mm=12.0, plausible=False, flags=("landmark RMS 12.0 mm > 8.0",)),
-        FakeScan("s2", fail_stage="landmarks", fail_code="E611"),
-    ]
-    cfg, manifest, cache_root = make_fake_cache(tmp_path / "data", flame, specs)
-    recon = tmp_path / "recon" / "s0"  # a fit-scan result for s0: points + its picture
-    recon.mkdir(parents=True)
-    pts, cols = gt_points(flame, specs[0])
-    save_npz(recon / "recon.npz", {"points": pts + 0.01, "colors": cols})
-    Image.fromarray(np.full((16, 32, 3), 90, np.uint8)).save(recon / "posed_front.png")
-    rows = select_rows(manifest)
-    res = evaluate(cfg, manifest, cache_root, rows, EvalSettings(n_points=N_GT), recon.parent, flame)
-    write_tables(res, cache_root / "evaluation")
-    run = tmp_path / "runs" / "20260101-000000"
-    (run / "checkpoints").mkdir(parents=True)
-    (run / "checkpoints" / "last.pt").write_bytes(b"x" * 1000)
-    (run / "config.toml").write_text('name = "tiny"\n')
-    lines = ["step,epoch,loss,occ,iou"] + [
-        f"{s},{s // 10},{1.0 / (s + 1)},{0.5 / (s + 1)},{s / 50}" for s in range(50)
-    ]
-    (run / "metrics.csv").write_text("\n".join(lines) + "\n")
-    (run / "generate").mkdir()
-    Image.fromarray(np.full((20, 30, 3), 200, np.uint8)).save(run / "generate" / "head_000.png")
-    return cfg, manifest, cache_root, tmp_path / "runs"
-
-
 def _parse(path) -> StrictPage:
     p = StrictPage()
     p.feed(path.read_text())
     p.close()
     assert p.errors == [] and p.stack == []
     return p
+
+
+def _section(text: str, sid: str) -> str:
+    """The HTML of one scan's section (up to the next section or the training part)."""
+    i = text.index(f'id="scan-{sid}"')
+    ends = [j for j in (text.find('<div class="scan ', i), text.find("<h2>Training</h2>", i)) if j > 0]
+    return text[i : min(ends)]
 
 
 def test_report_embeds_pictures_failures_and_flags(fake_run, tmp_path):
@@ -118,10 +90,9 @@ def test_report_embeds_pictures_failures_and_flags(fake_run, tmp_path):
             assert src.startswith("data:image/jpeg;base64,")
             with Image.open(io.BytesIO(base64.b64decode(src.split(",", 1)[1]))) as im:
                 assert im.width > 0 and im.height > 0
-    assert "s2" not in page.images  # the failed scan has no pictures ...
-    assert (
-        "E611" in text and "no view has a face" in text and "is the scan a head?" in text
-    )  # ... but its code
+    # the failed scan shows its render sheet (what the detector saw), its code and hint
+    assert len(page.images["s2"]) == 1 and "s2 · render sheet" in text
+    assert "E611" in text and "no view has a face" in text and "is the scan a head?" in text
     assert 'class="chip failed"' in text and 'class="chip blocked"' in text
     assert 'class="scan bad" id="scan-s1"' in text and 'class="scan ok" id="scan-s0"' in text
     assert '<td class="num bad">12.00</td>' in text  # landmark RMS beyond fit_flame.max_lmk_rms_mm
@@ -146,7 +117,7 @@ def test_report_embeds_pictures_failures_and_flags(fake_run, tmp_path):
         "scans": 3,
         "with_problems": 2,
         "with_warnings": 0,
-        "images": 8,
+        "images": 9,
         "bytes": len(text.encode()),
     }
 
@@ -160,7 +131,7 @@ def test_report_cli_copy_mode_writes_files(fake_run, tmp_path):
     assert "3 scans, 2 with problems" in res.output
     page = _parse(out)
     srcs = [s for v in page.images.values() for s in v]
-    assert len(srcs) == 8 and all(s.startswith("run_files/") for s in srcs)
+    assert len(srcs) == 9 and all(s.startswith("run_files/") for s in srcs)
     for s in srcs:
         assert (out.parent / s).is_file()
     res = CliRunner().invoke(app, [*args[:3], "--cache", str(tmp_path / "nope"), "--out", str(out)])
@@ -195,8 +166,7 @@ def test_report_marks_flagged_fits_and_names_the_standin(fake_run, tmp_path):
     build_report(cfg, manifest, cache_root, select_rows(manifest), out)
     _parse(out)
     text = out.read_text()
-    s1 = text[text.index('id="scan-s1"') : text.index("</div></div>", text.index('id="scan-s1"'))]
-    s0 = text[text.index('id="scan-s0"') : text.index("</div></div>", text.index('id="scan-s0"'))]
+    s1, s0 = _section(text, "s1"), _section(text, "s0")
     assert '<span class="chip flagged">fit-flame: flagged</span>' in s1
     assert "fit-flame: ok" not in s1 and '<td class="bad">no</td>' in s1
     assert '<tr class="flagged">' in s1 and '<td class="bad">flagged</td>' in s1
