@@ -212,7 +212,12 @@ class Output:
         dir = Path(dir)
         arrays = load_npz(dir / "artifact.npz")
         meta = read_json(dir / "output.json")
-        uc = meta["unit_choice"]
+        uc = meta.get("unit_choice") or {  # an entry written before the unit was found here
+            "m_per_unit": UNIT_TO_M.get(meta["unit"], float("nan")),
+            "source": "declared",
+            "declared": meta["unit"],
+            "estimate": None,
+        }
         return cls(
             scan_id=meta["scan_id"],
             unit=meta["unit"],
