@@ -288,7 +288,7 @@ def glob_manifest(
     root = Path(root)
     rows, seen = [], set()
     for p in sorted(root.glob(pattern)):
-        if not p.is_file() or p.suffix.lower() not in MESH_SUFFIXES:
+        if not p.is_file() or not p.name.lower().endswith(MESH_SUFFIXES):
             continue
         rel = p.relative_to(root)
         sid = safe_scan_id(str(rel.with_suffix("")).replace("/", "__"))
