@@ -10,6 +10,7 @@ from typing import Literal
 
 from pydantic import Field
 
+from headprep.model.objective import STAGE1, STAGE1_SWITCHES, Objective, Stage1Switches, resolve
 from headprep.stages.base import StageConfig
 
 _NC = {"cache": False}  # not part of what the run computes (device, logging, workers)
@@ -105,10 +106,11 @@ class TextureConfig(StageConfig):
     multires: int = Field(6, description="positional-encoding frequencies")
     weight_norm: bool = Field(True, description="weight-normalised linear layers")
     softplus_beta: float = Field(100.0, description="Softplus beta of the hidden activations")
-    global_orient: bool = Field(
-        False,
-        description="feed the global head rotation to T (the reference does; off: its 3 pose "
-        "inputs are zero, so colours do not depend on where the head faces)",
+    global_orient: bool | None = Field(
+        None,
+        description="feed the global head rotation to T (the paper's theta and the reference code "
+        "do; off: its 3 pose inputs are zero, so colours do not depend on where the head faces); "
+        "unset: stage2.objective decides (paper: off, reference-code: on)",
     )
 
 
@@ -203,9 +205,50 @@ class TrainConfig(StageConfig):
         description="'live': nearest canonical FLAME vertex of the current canonical points; "
         "'precomputed_first_epoch': the skin-targets stage's surface points during the pretrain epochs",
     )
+    objective: Objective = Field(
+        "paper",
+        description="stage-1 objective: 'paper' (the default) or 'reference-code' (the authors' "
+        "code); sets every stage-1 switch below that is not set (table: headprep.model.losses)",
+    )
+    shape_reg_count: Literal[1, 2] | None = Field(
+        None,
+        description="mean(z_shape^2) enters the total this many times (paper 1; code 2: reg_shape "
+        "+ reg_lbs); unset: the objective's",
+    )
+    occ_average: Literal["rooted_per_scan", "all_points"] | None = Field(
+        None,
+        description="occupancy BCE averaged over the points with a root, per scan ('rooted_per_scan'), "
+        "or over all points (code; no-root points carry the constant logit -1000); unset: the objective's",
+    )
+    flame_nn_points: Literal["canonical", "neutral"] | None = Field(
+        None,
+        description="FLAME-loss nearest vertex (shaped canonical FLAME mesh) of the canonical point x_c "
+        "or of the shape-neutral x_n = D(x_c) (code); unset: the objective's",
+    )
+    flame_grad: Literal["skinning", "deformer"] | None = Field(
+        None,
+        description="FLAME loss trains C only (input detached), or also D and the root through "
+        "x_n (code); unset: the objective's",
+    )
+    flame_average: Literal["rooted_per_scan", "near_pooled"] | None = Field(
+        None,
+        description="FLAME loss over near points with a root, per scan, or over all near points "
+        "pooled over the batch (code); unset: the objective's",
+    )
+    bone_occ_points: Literal["neutral", "through_shape_removal"] | None = Field(
+        None,
+        description="bone-occupancy points on the zero-identity skeleton go to G as they are, or "
+        "through D with the scan's betas first (code); unset: the objective's",
+    )
+    joint_weight_points: Literal["midpoints", "child_joints"] | None = Field(
+        None,
+        description="parent one-hot weight targets at the bone midpoints, or at the child joints "
+        "(code: two targets there); unset: the objective's",
+    )
     precision: Literal["fp32", "bf16"] = Field(
         "fp32",
-        description="bf16 autocast of the generator and occupancy net (CUDA only; root finding stays fp32)",
+        description="bf16 autocast of the generator and occupancy net (CUDA only; root finding stays "
+        "fp32); fp32 for reproduction",
     )
     device: Literal["auto", "cpu", "cuda"] = Field(
         "auto", description="training device", json_schema_extra=_NC
@@ -214,6 +257,17 @@ class TrainConfig(StageConfig):
     log_every: int = Field(10, description="metrics CSV row every N steps", json_schema_extra=_NC)
     checkpoint_every: int = Field(1000, description="checkpoint every N steps", json_schema_extra=_NC)
     progress: bool = Field(True, description="rich progress bar on rank 0", json_schema_extra=_NC)
+    ddp_timeout_min: float = Field(
+        360.0,
+        gt=0,
+        description="torchrun: timeout of the process group's collectives and barriers in minutes "
+        "(the barrier after the stage-2 precompute waits for the slowest rank; NCCL's default is 10)",
+        json_schema_extra=_NC,
+    )
+
+    def switches(self) -> Stage1Switches:
+        """The stage-1 switches: the objective's, with the explicitly set ones replaced."""
+        return resolve(STAGE1, self.objective, {k: getattr(self, k) for k in STAGE1_SWITCHES})
 
     @classmethod
     def tiny(cls) -> "TrainConfig":

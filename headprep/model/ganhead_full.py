@@ -39,6 +39,10 @@ class Stage2Batch:
         pix_rgb: (B, Mp, 3) the view's RGB at those pixels, [0, 1].
         pix_normal: (B, Mp, 3) the view's normal map decoded to vectors (2 v - 1).
         pix_weight: (B, Mp) 1 where the pixel is supervised (scan and model both hit it), else 0.
+        pix_coverage: (B,) supervised pixels of the view / S^2 (``stage2.image_average =
+            "whole_image"``), or None.
+        surf_color_range: (B, 2) min and max over all channels of each scan's stored surface
+            colours (``stage2.surface_color_norm = "minmax_per_scan"``), or None.
     """
 
     index: Tensor
@@ -51,9 +55,12 @@ class Stage2Batch:
     pix_rgb: Tensor
     pix_normal: Tensor
     pix_weight: Tensor
+    pix_coverage: Tensor | None = None
+    surf_color_range: Tensor | None = None
 
     def to(self, device: torch.device | str, dtype: torch.dtype = torch.float32) -> "Stage2Batch":
         f = lambda t: t.to(device=device, dtype=dtype)  # noqa: E731
+        opt = lambda t: None if t is None else f(t)  # noqa: E731
         return Stage2Batch(
             index=self.index.to(device),
             flame=params_to(self.flame, device, dtype),
@@ -70,6 +77,8 @@ class Stage2Batch:
                     "pix_weight",
                 )
             },
+            pix_coverage=opt(self.pix_coverage),
+            surf_color_range=opt(self.surf_color_range),
         )
 
 

@@ -1,8 +1,39 @@
-"""Stage-1 losses (reference/ganhead.md §2.8, paper §3.4), with the reference quirks fixed.
+"""Stage-1 losses (reference/ganhead.md §2.8, paper §3.4), and the table of objective switches.
 
-Total = l_occ BCE + l_flame L_lbs + l_disp L_deshape + l_reg mean(z^2) [+ first epochs:
-l_bone_occ bone BCE + l_bone_w joint-weight MSE]. Deliberate differences from the reference
-code (its §2.13 quirks):
+Total = l_occ BCE + l_flame L_lbs + l_disp L_deshape + n_reg l_reg mean(z^2) [+ first epochs:
+l_bone_occ bone BCE + l_bone_w joint-weight MSE]. Stage 2 is :mod:`headprep.model.losses_fine`.
+
+Objectives
+----------
+Each stage has an ``objective``: ``train.objective`` (stage 1) and ``stage2.objective``
+(stage 2), ``"paper"`` (the default everywhere) or ``"reference-code"`` (the authors' code,
+``wsj-sjtu/GANHead`` 76c98ce). Each difference between the two is one named switch; a
+switch left unset takes its stage's objective's value, one set in the TOML or with
+``--set`` wins. ``pipelines/train_reference_code.toml`` sets every switch to the code's
+value. "paper" is the paper where it says something and headprep's reading where it does
+not; the one place where the default departs from the paper is ``model.texture.global_orient``.
+
+| switch | paper (§3.4) | authors' code | default (`paper`) | why the default |
+| --- | --- | --- | --- | --- |
+| `train.shape_reg_count` | L_reg = ‖z_shape‖², once | `2`: reg_shape + reg_lbs, both mean(z_shape²) x 1e-3 (cond['lbs'] is z_shape): 2e-3 in effect | `1` | the second copy regularises gDNA's LBS latent, which GANHead does not use |
+| `train.occ_average` | BCE over the sampled points; no rule for points without a root | `all_points`: mean over all 2250 points; a point without a root has the logit -1000 (BCE 1000 inside, 0 outside) | `rooted_per_scan` | the -1000 is a constant: no gradient, a logged loss dominated by it, and the rooted points' gradient divided by every point's count |
+| `train.flame_nn_points` | FLAME bases at the nearest neighbours of the query points x_c on the fitted FLAME surface | `neutral`: nearest vertex of the shape-neutral x_n = D(x_c) on the canonical mesh *with* the scan's betas | `canonical` | x_c and the shaped mesh are in one space (the code mixes spaces, ganhead.md §2.13) |
+| `train.flame_grad` | "weak supervision" of C's W, P, E | `deformer`: C at the non-detached x_n: gradients into C, D and the roots | `skinning` | L_lbs supervises C's bases; through x_n it would also move D and the roots toward FLAME's vertices |
+| `train.flame_average` | ‖·‖², normalisation not stated | `near_pooled`: sum over the near points (d² < 0.1, root or not) of the batch / their count | `rooted_per_scan` | a point without a root has no x_c; per-scan means make DDP ranks average to the whole batch's value |
+| `train.bone_occ_points` | first-epoch losses in Sup. Mat. | `through_shape_removal`: zero-identity skeleton points sent through D with the scan's betas, then G | `neutral` | the skeleton is already shape-neutral; D would remove the identity twice |
+| `train.joint_weight_points` | Sup. Mat. | `child_joints`: own one-hot at the 5 joints, parent one-hot at the 4 child joints again | `midpoints` | two targets at one point cannot both be met (the MSE pulls to 0.5 / 0.5) |
+| `stage2.image_average` | ‖I_r - I_gt‖², ‖N_r - N_gt‖² | `whole_image`: MSE over the whole 3 x S x S image, unsupervised pixels 0 (2.5-3x less weight) | `supervised_pixels` | the weight of the image terms should not depend on how much of the image the head covers |
+| `stage2.surface_average` | λ‖c - c_gt‖², λ(1 - n_gtᵀn) over the query points | `all_points`: mean over all 2000 samples, roots converged or not | `rooted` | a sample without a root has no canonical point; N and T are read at an arbitrary iterate |
+| `stage2.surface_color_norm` | c_gt: the scan's colour | `minmax_per_scan`: 3D colours min-max normalised per scan over all channels; images raw | `none` | one surface colour would get two targets (raw in 2D, stretched in 3D) |
+| `model.texture.global_orient` | T(x_c, z_color, f, θ ∈ R¹⁵, ψ): θ holds the global rotation | `true`: thetas = pose 15 + expression 50 | `false` (zeroed) | departs from the paper: the training views turn the head, so with it T learns colours that depend on where the head faces |
+
+Not switched (same under both objectives): the 2D mask (the code's per-element "real == 1"
+test also drops pure-white texels, and counts the pixels the scan covers but the model's
+mesh misses with the constant prediction 1; here a pixel is supervised where both hit it),
+the precomputed FLAME targets (``train.flame_targets``, a headprep option), the epoch
+counts and the batch sizes (``max_epochs``, ``batch_size``: settings, not objective).
+
+Under ``"paper"``, in detail:
 
 - the code regulariser is counted once;
 - the live FLAME targets are the nearest vertex of the canonical FLAME mesh *with the scan's
@@ -16,7 +47,7 @@ code (its §2.13 quirks):
   without a root is outside; inside points without one carry no gradient);
 - the masked means (occupancy, FLAME) are per scan, then averaged over the scans, so the
   loss of a batch split over data-parallel ranks averages to the loss of the whole batch.
-"""
+"""  # noqa: E501
 
 import torch
 import torch.nn.functional as F
@@ -24,6 +55,7 @@ from torch import Tensor
 
 from headprep.model.config import TrainConfig
 from headprep.model.ganhead import GANHead, OutputKey, Stage1Batch
+from headprep.model.objective import Stage1Switches
 
 
 def nearest_vertex(points: Tensor, verts: Tensor, chunk: int = 2048) -> tuple[Tensor, Tensor]:
@@ -60,14 +92,21 @@ def flame_targets_bary(model: GANHead, face: Tensor, bary: Tensor) -> tuple[Tens
 
 
 def flame_basis_loss(
-    pred: tuple[Tensor, Tensor, Tensor], target: tuple[Tensor, Tensor, Tensor], mask: Tensor, cfg: TrainConfig
+    pred: tuple[Tensor, Tensor, Tensor],
+    target: tuple[Tensor, Tensor, Tensor],
+    mask: Tensor,
+    cfg: TrainConfig,
+    pooled: bool = False,
 ) -> Tensor:
     """a_w|w - w*|^2 + a_p|P - P*|^2 + a_e|E - E*|^2 averaged over each scan's masked points,
-    then over the scans (a mean of per-scan means: data-parallel ranks average to the same value)."""
+    then over the scans (a mean of per-scan means: data-parallel ranks average to the same value);
+    ``pooled``: over the masked points of the whole batch (the reference code)."""
     m = mask.to(pred[0].dtype)
-    n = m.sum(-1).clamp_min(1.0)  # (B,)
     terms = [(p - t).square().flatten(2).sum(-1) for p, t in zip(pred, target)]  # each (B, N)
     weights = (cfg.flame_weight_w, cfg.flame_weight_pose, cfg.flame_weight_expr)
+    if pooled:
+        return sum(a * (t * m).sum() for a, t in zip(weights, terms)) / m.sum().clamp_min(1.0)
+    n = m.sum(-1).clamp_min(1.0)  # (B,)
     return (sum(a * (t * m).sum(-1) for a, t in zip(weights, terms)) / n).mean()
 
 
@@ -92,20 +131,37 @@ def bone_points(
     return pts.reshape(B, -1, 3)
 
 
-def joint_weight_targets(joints: Tensor, parents: Tensor) -> tuple[Tensor, Tensor]:
-    """Joints (own one-hot) and bone midpoints (parent one-hot): (B, J, 3) -> points (B, 2J-1, 3), targets."""
+def joint_weight_targets(
+    joints: Tensor, parents: Tensor, parent_at: str = "midpoints"
+) -> tuple[Tensor, Tensor]:
+    """Joints (own one-hot) and, per bone, a point with the parent's one-hot: (B, J, 3) ->
+    points (B, 2J-1, 3), targets (B, 2J-1, J). ``parent_at``: ``"midpoints"`` of the bones, or
+    ``"child_joints"`` (the reference code: the child joint again, with a second target)."""
     B, J = joints.shape[:2]
     eye = torch.eye(J, dtype=joints.dtype, device=joints.device)
-    mid = 0.5 * (joints[:, 1:] + joints[:, parents[1:]])
-    pts = torch.cat([joints, mid], dim=1)
+    if parent_at == "child_joints":
+        extra = joints[:, 1:]
+    else:
+        extra = 0.5 * (joints[:, 1:] + joints[:, parents[1:]])
+    pts = torch.cat([joints, extra], dim=1)
     tgt = torch.cat([eye, eye[parents[1:]]], dim=0)[None].expand(B, -1, -1)
     return pts, tgt
 
 
 def stage1_loss_dict(
-    model: GANHead, batch: Stage1Batch, cfg: TrainConfig, *, pretrain: bool, precomputed_targets: bool
+    model: GANHead,
+    batch: Stage1Batch,
+    cfg: TrainConfig,
+    *,
+    pretrain: bool,
+    precomputed_targets: bool,
+    switches: Stage1Switches | None = None,
 ) -> dict[str, Tensor]:
-    """All stage-1 terms of one batch (see the module docstring); ``"loss"`` is the weighted total."""
+    """All stage-1 terms of one batch (see the module docstring); ``"loss"`` is the weighted total.
+
+    ``switches``: the objective's switches (default ``cfg.switches()``).
+    """
+    sw = switches or cfg.switches()
     f6, deformer = model.flame6, model.deformer
     cond = f6.skin_cond(batch.flame)
     betas = cond.betas
@@ -115,11 +171,14 @@ def stage1_loss_dict(
     out = model.get_outputs(batch.points, cond, vol)
     valid = out[OutputKey.VALID]
     logits = out[OutputKey.LOGITS]
-    # 1. occupancy BCE in posed space over points with a root
+    # 1. occupancy BCE in posed space over points with a root (or over all: reference code)
     bce = F.binary_cross_entropy_with_logits(logits, batch.labels, reduction="none")
     vf = valid.to(bce.dtype)
-    l_occ = ((bce * vf).sum(-1) / vf.sum(-1).clamp_min(1.0)).mean()  # per-scan means, then their mean
-    # 2. FLAME skinning / blend-basis loss (trains C; its inputs are detached)
+    if sw.occ_average == "all_points":
+        l_occ = bce.mean()
+    else:
+        l_occ = ((bce * vf).sum(-1) / vf.sum(-1).clamp_min(1.0)).mean()  # per-scan means, then their mean
+    # 2. FLAME skinning / blend-basis loss (trains C; its inputs are detached unless flame_grad)
     x_c = out[OutputKey.CANONICAL].detach()
     if precomputed_targets:
         if batch.nn_face is None or batch.nn_bary is None or batch.nn_dist is None:
@@ -127,21 +186,26 @@ def stage1_loss_dict(
         target = flame_targets_bary(model, batch.nn_face, batch.nn_bary)
         near = batch.nn_dist.square() < cfg.flame_max_sq_dist
     else:
-        idx, d2 = nearest_vertex(x_c, shaped["vertices"])
+        query = x_c if sw.flame_nn_points == "canonical" else out[OutputKey.NEUTRAL].detach()
+        idx, d2 = nearest_vertex(query, shaped["vertices"])
         target = flame_targets_vertex(model, idx)
         near = d2 < cfg.flame_max_sq_dist
-    pred = deformer.skinning(out[OutputKey.NEUTRAL].detach())
-    l_flame = flame_basis_loss(pred, target, near & valid, cfg)
+    x_n = out[OutputKey.NEUTRAL]
+    pred = deformer.skinning(x_n.detach() if sw.flame_grad == "skinning" else x_n)
+    if sw.flame_average == "near_pooled":
+        l_flame = flame_basis_loss(pred, target, near, cfg, pooled=True)
+    else:
+        l_flame = flame_basis_loss(pred, target, near & valid, cfg)
     # 3. shape removal on the canonical FLAME vertices: D(M(beta, theta0), beta) ~ M(0, theta0)
     l_disp = F.mse_loss(deformer.shape_removal(shaped["vertices"], betas[:, None]), neutral["vertices"])
-    # 4. code regulariser (once)
+    # 4. code regulariser (once; twice in the reference code)
     z = model.z_shape(batch.index)
     l_reg = z.square().mean()
     total = (
         cfg.lambda_occ * l_occ
         + cfg.lambda_flame * l_flame
         + cfg.lambda_disp * l_disp
-        + cfg.lambda_reg * l_reg
+        + cfg.lambda_reg * sw.shape_reg_count * l_reg
     )
     terms = {"occ": l_occ, "flame": l_flame, "disp": l_disp, "reg": l_reg}
     # 5. first-epoch bone losses on the shape-neutral skeleton
@@ -153,9 +217,11 @@ def stage1_loss_dict(
         parents = f6.layer.parents
         joints0 = neutral["joints"]  # canonical: zero translation
         pts = bone_points(joints0, parents, cfg.bone_points, cfg.bone_jitter, gen)
+        if sw.bone_occ_points == "through_shape_removal":
+            pts = deformer.shape_removal(pts, betas[:, None])
         bone_logits, _ = model.neutral_logits(pts, vol)
         l_bone_occ = F.binary_cross_entropy_with_logits(bone_logits, torch.ones_like(bone_logits))
-        jpts, jtgt = joint_weight_targets(joints0, parents)
+        jpts, jtgt = joint_weight_targets(joints0, parents, sw.joint_weight_points)
         l_bone_w = F.mse_loss(deformer.skinning(jpts)[0], jtgt)
         total = total + cfg.lambda_bone_occ * l_bone_occ + cfg.lambda_bone_w * l_bone_w
         terms |= {"bone_occ": l_bone_occ, "bone_w": l_bone_w}

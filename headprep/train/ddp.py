@@ -2,12 +2,16 @@
 
 ``torchrun --nproc_per_node=N -m headprep.train --config ...`` sets RANK / WORLD_SIZE /
 LOCAL_RANK / MASTER_ADDR / MASTER_PORT; :func:`init_distributed` then joins the group with
-NCCL on GPUs and gloo on CPUs. Without those variables it is a single process. Errors:
-E715 distributed set-up failed.
+NCCL on GPUs and gloo on CPUs. Without those variables it is a single process. The group's
+timeout (``train.ddp_timeout_min``, default 6 h) bounds every collective and barrier: the
+barrier after the stage-2 precompute waits for the slowest rank's share of the scans, which
+at the reference size takes far longer than NCCL's default 10 minutes. Errors: E715
+distributed set-up failed.
 """
 
 import os
 from dataclasses import dataclass
+from datetime import timedelta
 
 import torch
 import torch.distributed as dist
@@ -49,8 +53,10 @@ def pick_device(pref: str, local_rank: int = 0) -> torch.device:
     return torch.device("cpu")
 
 
-def init_distributed(device_pref: str = "auto") -> DistInfo:
-    """Join the torchrun group if the environment names one (idempotent)."""
+def init_distributed(device_pref: str = "auto", timeout_min: float | None = None) -> DistInfo:
+    """Join the torchrun group if the environment names one (idempotent: a group already
+    joined keeps its timeout). ``timeout_min``: the group's collective / barrier timeout
+    (None: torch's default)."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
     local_rank = int(os.environ.get("LOCAL_RANK", "0"))
     device = pick_device(device_pref, local_rank)
@@ -61,7 +67,8 @@ def init_distributed(device_pref: str = "auto") -> DistInfo:
         if device.type == "cuda":
             torch.cuda.set_device(device)
         try:
-            dist.init_process_group(backend=backend, init_method="env://")
+            kw = {} if timeout_min is None else {"timeout": timedelta(minutes=timeout_min)}
+            dist.init_process_group(backend=backend, init_method="env://", **kw)
         except Exception as exc:
             raise StageError(
                 "E715",

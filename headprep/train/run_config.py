@@ -1,6 +1,7 @@
 """The training-run file: ``[model]``, ``[train]``, ``[data]``, ``[flame]`` and ``[stage2]`` TOML sections.
 
-Presets live in ``pipelines/train_tiny.toml`` and ``pipelines/train_reference.toml``; any
+Presets live in ``pipelines/train_tiny.toml``, ``pipelines/train_reference.toml`` and
+``pipelines/train_reference_code.toml`` (the authors' code's objective); any
 key can be overridden with ``--set train.lr=5e-4`` style strings (JSON values with a
 string fallback, as the pipeline config). Unknown keys are E401, bad values E402.
 :func:`dump_toml` writes the resolved config into each run folder (``config.toml``).
@@ -70,6 +71,16 @@ class Stage1RunConfig(StageConfig):
     data: DataConfig = DataConfig()
     flame: FlameConfig = FlameConfig()
     stage2: Stage2Config = Stage2Config()
+
+    def resolved(self) -> "Stage1RunConfig":
+        """This config with ``model.texture.global_orient`` set (unset: ``stage2.objective``
+        decides), so that run folders and checkpoints hold the value T was trained with."""
+        tex = self.model.texture
+        if tex.global_orient is not None:
+            return self
+        on = self.stage2.switches().texture_global_orient
+        model = self.model.model_copy(update={"texture": tex.model_copy(update={"global_orient": on})})
+        return self.model_copy(update={"model": model})
 
     @classmethod
     def tiny(cls) -> "Stage1RunConfig":

@@ -3,11 +3,11 @@
 One code path for one CPU process, one GPU and ``torchrun`` DDP (see :mod:`headprep.train.ddp`).
 Each step: a batch of scans (``train.batch_size`` per process) with ``points_near +
 points_uniform`` posed occupancy points each, the stage-1 losses
-(:func:`headprep.model.losses.stage1_loss_dict`), backward, global-norm clipping and an Adam
-step. The bone losses (and, with ``flame_targets = "precomputed_first_epoch"``, the
-precomputed FLAME targets) are on while ``epoch < pretrain_epochs``, one epoch being
-``passes_per_epoch`` visits of every scan. Rank 0 writes the run folder, the metrics CSV,
-the checkpoints and the progress bar.
+(:func:`headprep.model.losses.stage1_loss_dict`, with ``train.objective``'s switches),
+backward, global-norm clipping and an Adam step. The bone losses (and, with
+``flame_targets = "precomputed_first_epoch"``, the precomputed FLAME targets) are on while
+``epoch < pretrain_epochs``, one epoch being ``passes_per_epoch`` visits of every scan.
+Rank 0 writes the run folder, the metrics CSV, the checkpoints and the progress bar.
 
 Errors: E713 a non-finite loss; E714 the run cannot start (no scans, bf16 without CUDA,
 precomputed targets missing).
@@ -96,7 +96,8 @@ def train_stage1(
             "train.flame_targets = 'precomputed_first_epoch' but the dataset has no precomputed targets",
             "build it with with_nn=True (run 'headprep skin-targets')",
         )
-    info = ddp.init_distributed(tc.device)
+    info = ddp.init_distributed(tc.device, tc.ddp_timeout_min)
+    log.info("stage-1 objective %r: %s", tc.objective, tc.switches())
     if tc.precision == "bf16" and info.device.type != "cuda":
         raise StageError(
             "E714", "train.precision = 'bf16' needs a CUDA device", "use precision = 'fp32' on CPU"

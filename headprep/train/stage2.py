@@ -111,6 +111,7 @@ def train_stage2(
         A :class:`~headprep.train.stage1.TrainResult` (``stage`` 2; ``model`` the
         :class:`GANHeadFull`).
     """
+    cfg = cfg.resolved()  # model.texture.global_orient from stage2.objective when unset
     s2, tc = cfg.stage2, cfg.train
     if checkpoint is None:
         raise _start_error(
@@ -123,7 +124,8 @@ def train_stage2(
             f"scan {dataset.scan_ids[0]!r} has no training views",
             "stage 2 needs the sample stage's views (or data.n_views > 0 for synthetic data)",
         )
-    info = ddp.init_distributed(tc.device)
+    info = ddp.init_distributed(tc.device, tc.ddp_timeout_min)
+    log.info("stage-2 objective %r: %s", s2.objective, s2.switches(cfg.model.texture.global_orient))
     state = load_checkpoint(checkpoint, info.device)
     stage = checkpoint_stage(state)
     if state["scan_ids"] != dataset.scan_ids:
@@ -169,7 +171,8 @@ def train_stage2(
     if pre_dir is None or cfg.stage2.precompute_dir:
         pre_dir = _precompute_dir(cfg, init_path, out_dir)
     init_info |= {"coarse_hash": model_hash, "precompute_dir": str(pre_dir)}
-    # precompute: each rank its share, then everyone reads the cache lazily
+    # precompute: each rank its share, then everyone reads the cache lazily (the barrier
+    # waits up to train.ddp_timeout_min for the slowest rank)
     t0 = time.perf_counter()
     for i in range(info.rank, len(dataset), info.world_size):
         cached_correspondences(model.coarse, i, dataset.scan(i), s2.precompute, pre_dir, model_hash)

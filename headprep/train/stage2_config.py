@@ -3,11 +3,15 @@
 Defaults are the reference values (reference/ganhead.md §2.9-2.11): Adam lr 2e-3, 4 scans
 per step, 10 Broyden steps, 2000 surface points per scan and step, one random view per scan
 and step, every loss weight 1 and the code regularisers 1e-3. The ``[stage2]`` section of a
-training TOML fills :class:`Stage2Config`; ``train.stage = 2`` selects it.
+training TOML fills :class:`Stage2Config`; ``train.stage = 2`` selects it. ``objective``
+and its switches: the table in :mod:`headprep.model.losses`.
 """
+
+from typing import Literal
 
 from pydantic import Field
 
+from headprep.model.objective import STAGE2, STAGE2_SWITCHES, Objective, Stage2Switches, resolve
 from headprep.stages.base import StageConfig
 
 _NC = {"cache": False}
@@ -66,6 +70,27 @@ class Stage2Config(StageConfig):
     lambda_normal_3d: float = Field(1.0, description="weight of the surface normal term 1 - cos")
     lambda_reg_detail: float = Field(1e-3, description="weight of mean(z_detail^2)")
     lambda_reg_color: float = Field(1e-3, description="weight of mean(z_color^2)")
+    objective: Objective = Field(
+        "paper",
+        description="stage-2 objective: 'paper' (the default) or 'reference-code' (the authors' "
+        "code); sets every stage-2 switch below that is not set, and model.texture.global_orient "
+        "when that is not set (table: headprep.model.losses)",
+    )
+    image_average: Literal["supervised_pixels", "whole_image"] | None = Field(
+        None,
+        description="image MSEs averaged over the supervised pixels, or over the whole S x S image "
+        "(code; unsupervised pixels count 0); unset: the objective's",
+    )
+    surface_average: Literal["rooted", "all_points"] | None = Field(
+        None,
+        description="surface normal / colour terms averaged over the samples whose root converged, "
+        "or over all samples (code); unset: the objective's",
+    )
+    surface_color_norm: Literal["none", "minmax_per_scan"] | None = Field(
+        None,
+        description="surface-sample colour targets as stored, or min-max normalised per scan over "
+        "all channels (code) before the map to [-1, 1]; unset: the objective's",
+    )
     precompute: PrecomputeConfig = PrecomputeConfig()
     precompute_dir: str = Field(
         "",
@@ -74,6 +99,13 @@ class Stage2Config(StageConfig):
     )
     log_every: int = Field(10, description="metrics CSV row every N steps", json_schema_extra=_NC)
     checkpoint_every: int = Field(1000, description="checkpoint every N steps", json_schema_extra=_NC)
+
+    def switches(self, texture_global_orient: bool | None = None) -> Stage2Switches:
+        """The stage-2 switches: the objective's, with the explicitly set ones replaced
+        (``texture_global_orient``: ``model.texture.global_orient``)."""
+        explicit = {k: getattr(self, k, None) for k in STAGE2_SWITCHES}
+        explicit["texture_global_orient"] = texture_global_orient
+        return resolve(STAGE2, self.objective, explicit)
 
     @classmethod
     def tiny(cls) -> "Stage2Config":

@@ -7,6 +7,9 @@ what an uninterrupted one draws. Per item: ``surface_points`` random surface sam
 scan covers (``view_mask``) and that have a precomputed canonical point. With
 ``pixels_per_view = 0`` every such pixel is used, padded to ``S^2`` rows with weight 0 (the
 reference's full image); otherwise that many are drawn (with replacement when fewer exist).
+Each item also carries the view's supervised fraction of its S^2 pixels and the min / max of
+the scan's surface colours (the reference-code objective's whole-image mean and min-max
+colour normalisation, :mod:`headprep.model.losses_fine`).
 """
 
 from collections import OrderedDict
@@ -106,9 +109,18 @@ class Stage2Dataset(Dataset):
             "pix_rgb": torch.from_numpy(rgb),
             "pix_normal": torch.from_numpy(nrm),
             "pix_weight": torch.from_numpy(weight),
+            "pix_coverage": torch.tensor(len(pix) / S2, dtype=torch.float32),
+            "surf_color_range": torch.tensor(_color_range(s.surface_colors), dtype=torch.float32),
         }
         item |= {f"flame.{k}": torch.tensor(np.asarray(s.flame[k], np.float64)) for k in FLAME_SIZES}
         return item
+
+
+def _color_range(colors: np.ndarray) -> tuple[float, float]:
+    """(min, max) over all channels of a scan's surface colours ((0, 1) when there are none)."""
+    if len(colors) == 0:
+        return 0.0, 1.0
+    return float(np.min(colors)), float(np.max(colors))
 
 
 def collate2(items: list[dict]) -> Stage2Batch:
@@ -125,4 +137,6 @@ def collate2(items: list[dict]) -> Stage2Batch:
         pix_rgb=stack("pix_rgb"),
         pix_normal=stack("pix_normal"),
         pix_weight=stack("pix_weight"),
+        pix_coverage=stack("pix_coverage"),
+        surf_color_range=stack("surf_color_range"),
     )
