@@ -18,8 +18,10 @@ export_app = typer.Typer(no_args_is_help=True, help="Export cached artifacts in 
 config_app = typer.Typer(no_args_is_help=True, help="Inspect pipeline configs.")
 app.add_typer(manifest_app, name="manifest")
 app.add_typer(export_app, name="export")
+import_app = typer.Typer(no_args_is_help=True, help="Import other tools' results as cache entries.")
+app.add_typer(import_app, name="import")
 app.add_typer(config_app, name="config")
-cache_app = typer.Typer(no_args_is_help=True, help="Check and clean a stage cache (checksums, unused entries).")
+cache_app = typer.Typer(no_args_is_help=True, help="Check, measure and clean a stage cache (checksums, footprint, unused entries).")
 app.add_typer(cache_app, name="cache")
 
 ConfigOpt = Annotated[Path | None, typer.Option("--config", "-c", help="pipeline preset, e.g. pipelines/demo.toml")]
@@ -84,9 +86,10 @@ def _stages(opts: dict, stages: list[str]) -> None:
     from headprep.preflight import preflight
     from headprep.report_text import print_summary
     from headprep.runner import run_pipeline, select_rows
-    from headprep.stages import get_spec
+    from headprep.stages import get_spec, with_implicit
 
     _setup_logging(opts["verbose"])
+    stages = with_implicit(stages)  # clean before the stages that use its meshes
     missing = [s for s in stages if get_spec(s) is None]
     if missing:
         _fail(
@@ -151,7 +154,8 @@ def _stage_command(stage: str, doc: str):
 
 
 for _name, _doc in [
-    ("render", "Render each scan: RGB, depth (m), normals, mask, face id + barycentrics per view."),
+    ("clean", "Repair each scan (pymeshlab); a decimated working copy above clean.face_budget."),
+    ("render", "Render each scan: RGB (lit, unlit), depth, mask per view (normals, face ids: render.keep)."),
     ("landmarks", "dlib 68 landmarks on every view, lifted to exact 3D surface points and fused."),
     ("fit-flame", "Similarity alignment, then the FLAME shape 100 / expression 50 / pose 15 fit."),
     ("sample", "Occupancy, surface colour/normal samples and 9 training views (training frame)."),
@@ -354,10 +358,19 @@ def evaluate_cli(config: ConfigOpt = None, manifest: ManifestOpt = Path("manifes
                  recon: Annotated[Path | None, typer.Option("--recon", help="fit-scan --out folder: <DIR>/<scan_id>/posed.ply (or recon.npz)")] = None,
                  out: Annotated[Path | None, typer.Option("--out", "-o", help="output folder (default <cache>/evaluation)")] = None,
                  n_points: Annotated[int, typer.Option("--points", help="points per set and scan")] = 100_000,
-                 threshold: Annotated[float, typer.Option("--threshold", help="F-score threshold, training units (0.05 = 8.33 mm)")] = 0.05,
+                 threshold: Annotated[float, typer.Option("--threshold", help="F-score threshold in --frame units (0.05 FLAME6 = 8.33 mm)")] = 0.05,
+                 frame: Annotated[str, typer.Option("--frame", help="length frame: flame6 (training frame), flame_m or mm")] = "flame6",
+                 chamfer: Annotated[str, typer.Option("--chamfer", help="l1 ((acc+comp)/2), l1_sum, l2sq or l2sq_sum")] = "l1",
+                 color_unit: Annotated[str, typer.Option("--color-unit", help="8bit (x255), percent, unit or signed ([-1, 1])")] = "8bit",
                  face_rule: Annotated[str, typer.Option("--face-rule", help="flame_face or z_half")] = "flame_face",
+                 face_crop: Annotated[bool, typer.Option("--face-crop", help="crop both sets to the face before the face metrics")] = False,
+                 compare_fits: Annotated[bool, typer.Option("--compare-fits", help="instead: vertex distances (mm) of imported vs own FLAME fits")] = False,
                  latest: Annotated[bool, typer.Option("--latest", help="newest cached outputs of any key")] = False) -> None:
-    """Chamfer, F-score and colour distance (paper Table 2) of the FLAME fits (and fit-scan results)."""
+    """Chamfer, F-score and colour distance (paper Table 2) of the FLAME fits (and fit-scan results).
+
+    The protocol switches (--frame, --chamfer, --color-unit, --face-rule, --face-crop) and
+    their defaults are documented in headprep/infer/evaluate.py. --compare-fits compares the
+    fits of 'headprep import ganhead-fits' with headprep's own (headprep/infer/compare_fits.py)."""
     from headprep.config import load_config
     from headprep.console import CONSOLE
     from headprep.infer.eval_tables import print_table, write_tables
@@ -365,8 +378,6 @@ def evaluate_cli(config: ConfigOpt = None, manifest: ManifestOpt = Path("manifes
     from headprep.manifest import read_manifest
     from headprep.runner import select_rows
     try:
-        if face_rule not in ("flame_face", "z_half"):
-            raise HeadprepError("E902", f"--face-rule {face_rule!r}", "flame_face or z_half")
         from headprep.pathcheck import check_out
         check_out(out or cache / "evaluation", option="--out" if out else "--cache (its evaluation/ folder)")
         cfg = load_config(config, set_ or [])
@@ -374,7 +385,11 @@ def evaluate_cli(config: ConfigOpt = None, manifest: ManifestOpt = Path("manifes
         rows = select_rows(m, splits=tuple(split) if split else ("train", "val", "test"))
         from headprep.console import flame_note
         flame_note(cfg.flame)
-        settings = EvalSettings(n_points=n_points, threshold=threshold, face_rule=face_rule, latest=latest, seed=cfg.run.seed)
+        if compare_fits:
+            from headprep.infer.compare_fits import run_compare
+            return run_compare(cfg, m, cache, rows, out or cache / "evaluation", latest, CONSOLE)
+        settings = EvalSettings(n_points=n_points, threshold=threshold, frame=frame, chamfer=chamfer, color_unit=color_unit,
+                                face_rule=face_rule, crop_targets=face_crop, latest=latest, seed=cfg.run.seed)
         result = evaluate(cfg, m, cache, rows, settings, recon_dir=recon)
         paths = write_tables(result, out or cache / "evaluation")
     except HeadprepError as exc:
@@ -533,6 +548,33 @@ def export_ganhead_cli(config: ConfigOpt = None, manifest: ManifestOpt = Path("m
         raise typer.Exit(code=1)
 
 
+@import_app.command("ganhead-fits")
+def import_ganhead_fits_cli(folder: Annotated[Path, typer.Argument(help="folder of <id>_flame.pkl (or <id>/<id>_flame.pkl) files")],
+                            config: ConfigOpt = None, manifest: ManifestOpt = Path("manifest.csv"),
+                            cache: CacheOpt = DEFAULT_CACHE, set_: SetOpt = None, root: RootOpt = None,
+                            force: ForceOpt = False) -> None:
+    """The GANHead authors' <id>_flame.pkl files -> fit-flame cache entries (keyed by the pkl's bytes).
+
+    Which mesh a pkl describes: fit_import.scan_frame (auto: the <id>.obj next to it when there
+    is one, as 'headprep export ganhead' writes, else the manifest's scan). Use the imported fits
+    downstream with --set fit_import.source=imported --set fit_import.dir=DIR (headprep/import_fits.py)."""
+    from headprep.config import load_config
+    from headprep.console import CONSOLE, flame_note
+    from headprep.import_fits import import_ganhead_fits, print_import
+    from headprep.manifest import read_manifest
+    from headprep.runner import select_rows
+    try:
+        cfg = load_config(config, set_ or [])
+        m = read_manifest(manifest, root)
+        flame_note(cfg.flame)
+        res = import_ganhead_fits(cfg, m, cache, select_rows(m), folder, force=force)
+    except HeadprepError as exc:
+        _fail(exc)
+    print_import(CONSOLE, res, cfg)
+    if res.failed:
+        raise typer.Exit(code=1)
+
+
 @config_app.command("show")
 def config_show_cli(config: ConfigOpt = None, set_: SetOpt = None) -> None:
     """Print the resolved config with each key's help."""
@@ -558,6 +600,20 @@ def cache_verify_cli(cache: CacheOpt = DEFAULT_CACHE,
     from headprep.console import CONSOLE
     try:
         code = run_verify(cache, fix, CONSOLE)
+    except HeadprepError as exc:
+        _fail(exc)
+    raise typer.Exit(code=code)
+
+
+@cache_app.command("du")
+def cache_du_cli(cache: CacheOpt = DEFAULT_CACHE,
+                 manifest: Annotated[Path | None, typer.Option("--manifest", "-m", help="also: what this manifest's keys reference and would need")] = None,
+                 config: ConfigOpt = None, set_: SetOpt = None, root: RootOpt = None) -> None:
+    """The cache's footprint per stage (MB, MB per scan), and with --manifest what its scans would need."""
+    from headprep.cache_du import run_du
+    from headprep.console import CONSOLE
+    try:
+        code = run_du(cache, manifest, config, set_ or [], root, CONSOLE)
     except HeadprepError as exc:
         _fail(exc)
     raise typer.Exit(code=code)

@@ -20,6 +20,7 @@ from typing import Literal
 from pydantic import Field, ValidationError
 
 from headprep.errors import ConfigError
+from headprep.stages import clean as _clean
 from headprep.stages import fit_flame as _fit
 from headprep.stages import landmarks as _lmk
 from headprep.stages import render as _render
@@ -62,17 +63,49 @@ class FlameConfig(StageConfig):
         return Path(d) if d else None
 
 
+class FitImportConfig(StageConfig):
+    """Where the ``fit-flame`` outputs of the downstream stages come from
+    (:mod:`headprep.import_fits`: ``headprep import ganhead-fits DIR``).
+
+    A section of its own, not a field of ``[fit_flame]``: that section is the fitting
+    algorithm's config and every field of it enters the key of headprep's own fits, so a
+    new field there would change every cached fit's key; this one enters only the key of an
+    imported fit (``source``, ``scan_frame``), never that of an own fit.
+    """
+
+    source: Literal["fit", "imported"] = Field(
+        "fit",
+        description="'fit': headprep's own fit-flame outputs; 'imported': the <id>_flame.pkl files "
+        "of `dir`, imported with 'headprep import ganhead-fits DIR' (their key is the pkl's, "
+        "not the landmarks')",
+    )
+    dir: str | None = Field(
+        None,
+        description="folder of the <id>_flame.pkl (or <id>/<id>_flame.pkl) files; relative to the "
+        "current folder; only their bytes enter keys",
+        json_schema_extra={"cache": False},
+    )
+    scan_frame: Literal["auto", "beside", "manifest"] = Field(
+        "auto",
+        description="which mesh a pkl describes: 'manifest': the manifest's scan file (the authors' "
+        "FaceVerse fits); 'beside': the <id>.obj next to the pkl (what 'headprep export ganhead' "
+        "writes), tied to the manifest's scan by its vertices; 'auto': 'beside' when that OBJ exists",
+    )
+
+
 class PipelineConfig(StageConfig):
     """The whole pipeline."""
 
     name: str = Field("default", json_schema_extra={"cache": False})
     run: RunConfig = RunConfig()
     flame: FlameConfig = FlameConfig()
+    clean: _clean.Config = _clean.Config()
     render: _render.Config = _render.Config()
     landmarks: _lmk.Config = _lmk.Config()
     fit_flame: _fit.Config = _fit.Config()
     sample: _sample.Config = _sample.Config()
     skin_targets: _skin.Config = _skin.Config()
+    fit_import: FitImportConfig = FitImportConfig()
 
 
 def _valid_keys(model_cls, prefix: str = "") -> list[str]:

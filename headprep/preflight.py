@@ -21,6 +21,8 @@ coded error with the next step:
    Scans that already have a folder are taken as cached, so rerunning a cached run on a
    nearly full disk is not refused; the estimate can therefore be low after a config
    change (then a full disk is still caught per scan, E696).
+4b. **pymeshlab** (E644): when ``clean`` runs (``clean.enabled``), the package is found
+   (``importlib.util.find_spec``; the coordinator does not import it).
 
 Then the checks of the environment the stages run in (:func:`check_environment`), sent as
 one task through the run's executor, so they run where the scans will (a pool worker, a
@@ -63,16 +65,18 @@ from headprep.pathcheck import check_cache, path_problem
 
 LOG = logging.getLogger("headprep")
 
-# Cache bytes one scan adds per stage, measured on the demo scans with the default config
-# (benchmarks/RESULTS.md, "Cache: 80.7 MB per scan (render 60.9, sample 12.3, skin-targets
-# 6.0, fit-flame 1.0, landmarks 0.4)"). render scales with its pixel count (views x
-# image_size^2) relative to the default render config; the others with nothing.
+# Cache bytes one scan adds per stage, measured on a demo scan with the default config
+# (benchmarks/RESULTS.md, "Cache footprint": 9.9 MB per scan with compact storage, issue
+# 16). render scales with its pixel count (views x image_size^2) relative to the default
+# render config; the others with nothing. clean stores a mesh only for a scan it changed
+# (the demo scans: their small holes are closed) and a working copy above clean.face_budget.
 BYTES_PER_SCAN = {
-    "render": 60.9e6,
-    "landmarks": 0.4e6,
-    "fit-flame": 1.0e6,
-    "sample": 12.3e6,
-    "skin-targets": 6.0e6,
+    "clean": 0.21e6,
+    "render": 2.0e6,
+    "landmarks": 0.47e6,
+    "fit-flame": 0.74e6,
+    "sample": 4.36e6,
+    "skin-targets": 2.12e6,
 }
 SPACE_MARGIN = 1.1  # run summaries, failure records, temporary folders while committing
 LISTED = 5  # problems named in one error message
@@ -123,6 +127,8 @@ def preflight(
     cache_root = check_cache(cache_root)
     _check_rows(manifest, rows, keep_going, res)
     _check_cache_space(cfg, manifest, rows, stages, Path(cache_root), force, res)
+    if "clean" in stages and cfg.clean.enabled:
+        _check_pymeshlab()
     specs = [stage_registry.get_spec(s) for s in stages]
     task = EnvTask(
         cfg.model_dump_json(), tuple(stages), any(getattr(sp, "needs_flame", False) for sp in specs)
@@ -143,6 +149,18 @@ def preflight(
     res.seconds = time.perf_counter() - t0
     LOG.info("preflight: %.2f s for %d scans, stages %s", res.seconds, len(rows), ", ".join(stages))
     return res
+
+
+def _check_pymeshlab() -> None:
+    """E644 when the clean stage's pymeshlab is not installed (found, not imported: cheap)."""
+    import importlib.util
+
+    if importlib.util.find_spec("pymeshlab") is None:
+        raise StageError(
+            "E644",
+            "the clean stage needs pymeshlab, which is not installed",
+            "pip install pymeshlab (requirements.txt), or set clean.enabled=false",
+        )
 
 
 def check_environment(task: EnvTask) -> dict:
@@ -317,6 +335,10 @@ def _scans_without_folder(cache_root: Path, stage: str, rows: list[ScanRow]) -> 
     return sum(r.scan_id not in have for r in rows)
 
 
+def _size(n: float) -> str:
+    return f"{n / 1e9:.2f} GB" if n >= 1e8 else f"{n / 1e6:.1f} MB"
+
+
 def _check_cache_space(
     cfg, manifest: Manifest, rows: list[ScanRow], stages: list[str], cache_root: Path, force: bool, res
 ) -> None:
@@ -345,11 +367,11 @@ def _check_cache_space(
         return
     res.bytes_needed, res.bytes_free = total, free
     if total > free:
-        parts = ", ".join(f"{s} {v / 1e9:.2f} GB ({n[s]} scans)" for s, v in need.items() if v)
+        parts = ", ".join(f"{s} {_size(v)} ({n[s]} scans)" for s, v in need.items() if v)
         raise CacheError(
             "E204",
-            f"not enough free space for the cache {cache_root}: about {total / 1e9:.2f} GB needed "
-            f"({parts}, plus {round((SPACE_MARGIN - 1) * 100)} % margin), {free / 1e9:.2f} GB free",
+            f"not enough free space for the cache {cache_root}: about {_size(total)} needed "
+            f"({parts}, plus {round((SPACE_MARGIN - 1) * 100)} % margin), {_size(free)} free",
             "free disk space, point --cache at a bigger disk, or run part of the manifest "
             "(--shard i/n); estimate: headprep.preflight.BYTES_PER_SCAN",
         )

@@ -26,6 +26,9 @@ def flagged_text(flagged: dict[str, list[str]], listed: int = FLAGGED_LISTED) ->
     return f"flagged {len(flagged)}: " + ", ".join(items) + more
 
 
+QA_LINES = 20  # per-scan summary lines printed per stage (all are in the run summary file)
+
+
 def print_summary(console: Console, summaries) -> None:
     for s in summaries:
         console.rule(s.stage)
@@ -42,6 +45,14 @@ def print_summary(console: Console, summaries) -> None:
             console.print(f"  FLAME model: {flame_text(s.flame)}", highlight=False)
         if flagged:
             console.print(f"  [yellow]{flagged_text(flagged)}[/yellow]", highlight=False)
+        qa = getattr(s, "qa", None) or {}
+        changed = {sid: line for sid, line in qa.items() if not line.startswith("unchanged")}
+        if qa:  # clean: what it changed, one line per changed scan (the first QA_LINES)
+            console.print(f"  changed {len(changed)} of {len(qa)} scans", highlight=False)
+            for sid, line in list(changed.items())[:QA_LINES]:
+                console.print(f"  {sid}: {line}", highlight=False, markup=False)
+            if len(changed) > QA_LINES:
+                console.print(f"  ... {len(changed) - QA_LINES} more in <cache>/runs/", highlight=False)
         for f in s.failed:
             console.print(f"  [red]{f['scan_id']}: [{f.get('code')}] {f.get('message')}[/red]")
             if f.get("hint"):

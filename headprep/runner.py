@@ -42,6 +42,7 @@ class TaskResult:
     error: dict | None = None
     warnings: list[str] = field(default_factory=list)
     flags: list[str] = field(default_factory=list)  # quality flags of the output (fit-flame)
+    qa: str = ""  # the output's one-line summary, for stages that have one (clean: what it changed)
 
 
 @dataclass
@@ -56,6 +57,7 @@ class StageSummary:
     wall_s: float = 0.0  # seconds spent in this stage, summed over its scans (workers run in parallel)
     flagged: dict[str, list[str]] = field(default_factory=dict)  # scan id -> reasons (see output_flags)
     flame: dict | None = None  # {"source", "name"} of the FLAME model, for stages that use FLAME
+    qa: dict[str, str] = field(default_factory=dict)  # scan id -> the output's summary line (clean)
 
     @property
     def ok(self) -> bool:
@@ -83,6 +85,26 @@ def _flame_hash(flame_json: str) -> str:
     return flame_files_hash(FlameConfig.model_validate_json(flame_json))
 
 
+def imported_fit_key(name: str, row: ScanRow, cfg: PipelineConfig, root: Path, scan_info: dict, key_of):
+    """With ``fit_import.source = "imported"``, fit-flame's key is the import's (from the
+    pkl's bytes, the scan and FLAME, not the landmarks: :func:`headprep.import_fits.imported_key`)
+    and fit-flame is never computed, only found (E636 when not imported); else None. The
+    implicit stages upstream of fit-flame (clean) keep their keys: the stages after it read
+    their meshes."""
+    if name != "fit-flame" or cfg.fit_import.source != "imported":
+        return None
+    from headprep.import_fits import imported_key
+
+    implicit, todo = {}, list(get_spec(name).upstream)
+    while todo:
+        spec = get_spec(up := todo.pop())
+        if spec is not None and getattr(spec, "implicit", False):
+            implicit[up] = key_of(up)
+        todo += list(spec.upstream) if spec is not None else []
+    flame = {"config": cfg.flame.semantic_dict(), "files": _flame_hash(cfg.flame.model_dump_json())}
+    return imported_key(row, cfg, root, scan_info, flame, implicit)
+
+
 def stage_keys(stage: str, row: ScanRow, cfg: PipelineConfig, root: Path) -> dict[str, str]:
     """Keys of ``stage`` and all its upstream stages for one scan."""
     keys: dict[str, str] = {}
@@ -92,6 +114,9 @@ def stage_keys(stage: str, row: ScanRow, cfg: PipelineConfig, root: Path) -> dic
     def key_of(name: str) -> str:
         if name in keys:
             return keys[name]
+        if (imported := imported_fit_key(name, row, cfg, root, scan_info, key_of)) is not None:
+            keys[name] = imported
+            return imported
         spec = get_spec(name)
         if spec is None:
             raise HeadprepError("E901", f"stage {name!r} is not built yet", "see README, 'Status'")
@@ -169,12 +194,18 @@ def execute_chain(task: ChainTask) -> list[TaskResult]:
     cfg = PipelineConfig.model_validate_json(task.config_json)
     cache = Cache(task.cache_root, log_corrupt=False)  # E202s go into the results' warnings
     root = Path(task.dataset_root)
-    loaded: list = []  # the parsed scan, once loaded (read-only arrays: stages share it)
+    loaded: dict = {}  # the parsed scan and the meshes clean made of it (read-only: stages share them)
 
-    def scan_once():
-        if not loaded:
-            loaded.append(_freeze(_load_row(task.row, root)))
-        return loaded[0]
+    def scan_once(kind: str = "raw", clean_key: str | None = None):
+        """The raw scan (parsed once), or with ``clean_key`` the mesh of ``kind`` ("working",
+        "full") that the clean entry of that key holds for it (:func:`cleaned_scan`)."""
+        if "raw" not in loaded:
+            loaded["raw"] = _freeze(_load_row(task.row, root))
+        if kind == "raw" or clean_key is None:
+            return loaded["raw"]
+        if kind not in loaded:
+            loaded[kind] = _freeze(cleaned_scan(cache, task.row, clean_key, loaded["raw"], kind, loaded))
+        return loaded[kind]
 
     results = []
     for stage in task.stages:
@@ -184,6 +215,37 @@ def execute_chain(task: ChainTask) -> list[TaskResult]:
         if res.status == "failed":
             break
     return results
+
+
+def cleaned_scan(cache: Cache, row: ScanRow, clean_key: str, raw, kind: str, memo: dict | None = None):
+    """The mesh of ``kind`` ("working" or "full", :func:`headprep.stages.clean.scan_for`) the
+    clean entry ``clean_key`` holds for ``raw`` (the raw scan where clean changed nothing);
+    E201 when the entry is missing. ``memo`` keeps the loaded clean output between calls."""
+    from headprep.stages.clean import scan_for
+
+    memo = {} if memo is None else memo
+    if "clean-output" not in memo:
+        entry = cache.lookup("clean", row.scan_id, clean_key)
+        if entry is None:
+            raise CacheError(
+                "E201",
+                f"no 'clean' output for scan {row.scan_id!r} (key {clean_key[:16]})",
+                "run 'headprep clean' or 'headprep run'",
+            )
+        memo["clean-output"] = load_output(entry, get_spec("clean").output_cls)
+    return scan_for(raw, memo["clean-output"], kind)
+
+
+def entry_qa(stage: str, entry_path: Path) -> str:
+    """The ``qa_line`` of a cached output that has one (clean), else ''."""
+    if stage != "clean":
+        return ""
+    from headprep.artifacts import read_json
+
+    try:
+        return str(read_json(Path(entry_path) / "output.json").get("qa_line", ""))
+    except (OSError, ValueError, AttributeError):
+        return ""
 
 
 def _freeze(scan):
@@ -205,9 +267,16 @@ def _execute_stage(
     try:
         keys = stage_keys(stage, row, cfg, root)
         key = keys[stage]
+        if stage == "fit-flame" and cfg.fit_import.source == "imported":  # found, never fitted here
+            from headprep.import_fits import require_imported
+
+            flags = entry_flags(stage, require_imported(cache, row, key).path)  # E636 / E202
+            return TaskResult(stage, sid, "cached", key, time.perf_counter() - t0, flags=flags)
         if not force and (hit := cache.lookup(stage, sid, key)) is not None:
             flags = entry_flags(stage, hit.path)
-            return TaskResult(stage, sid, "cached", key, time.perf_counter() - t0, flags=flags)
+            res = TaskResult(stage, sid, "cached", key, time.perf_counter() - t0, flags=flags)
+            res.qa = entry_qa(stage, hit.path)
+            return res
         spec = get_spec(stage)
         inputs = {}
         for up in spec.upstream:
@@ -219,7 +288,8 @@ def _execute_stage(
                     f"run 'headprep {up}' or 'headprep run --until {stage}'",
                 )
             inputs[up] = load_output(entry, get_spec(up).output_cls)
-        scan = scan_once()
+        # clean's working copy / full-resolution mesh where clean is upstream (StageSpec.scan)
+        scan = scan_once(spec.scan, keys.get("clean") if stage != "clean" else None)
         flame = _flame(cfg.flame.model_dump_json()) if spec.needs_flame else None
         section = getattr(cfg, spec.config_key)
         rng = scan_seed(cfg.run.seed, scan_hash(row, root), stage)
@@ -238,7 +308,14 @@ def _execute_stage(
             stage, {"plausible": getattr(out, "plausible", True), "flags": getattr(out, "flags", ())}
         )
         return TaskResult(
-            stage, sid, "computed", key, time.perf_counter() - t0, warnings=list(scan.warnings), flags=flags
+            stage,
+            sid,
+            "computed",
+            key,
+            time.perf_counter() - t0,
+            warnings=list(scan.warnings),
+            flags=flags,
+            qa=str(getattr(out, "qa_line", "")),
         )
     except HeadprepError as exc:
         err = exc.to_dict()
@@ -390,7 +467,8 @@ def run_pipeline(
     flame_info: dict | None = None,
 ) -> list[StageSummary]:
     """Run ``stages`` over ``rows``: one :class:`ChainTask` per scan (all its stages, in order,
-    in one worker: no barrier between stages, the scan parsed once).
+    in one worker: no barrier between stages, the scan parsed once). Implicit stages that a
+    requested one depends on (clean) run first (:func:`headprep.stages.with_implicit`).
 
     A scan that fails a stage is blocked in the later stages. Without ``keep_going`` the
     first failure cancels the chains that have not started (they count as ``not_run``;
@@ -405,8 +483,11 @@ def run_pipeline(
     of FLAME-using stages, when the caller has it (the preflight checks); else it is
     looked up here (loading the model in this process).
     """
+    from headprep.stages import with_implicit
+
     t0 = time.perf_counter()
     started = time.time()  # wall clock, compared with cache entries' mtimes (_died_chain)
+    stages = with_implicit(list(stages), get_spec)  # e.g. clean before render
     cfg_json = cfg.model_dump_json()
     summaries = {s: StageSummary(s) for s in stages}
     uses_flame = {s: getattr(get_spec(s), "needs_flame", False) for s in stages}
@@ -446,6 +527,8 @@ def run_pipeline(
                 summ.warnings[res.scan_id] = res.warnings
             if res.flags:
                 summ.flagged[res.scan_id] = res.flags
+            if res.qa:
+                summ.qa[res.scan_id] = res.qa
             summ.wall_s += res.seconds
             if on_result:
                 on_result(res)

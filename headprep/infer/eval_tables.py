@@ -58,21 +58,41 @@ def paper_rows(result: EvalResult) -> list[list[str]]:
     return out
 
 
+CHAMFER_TEXT = {
+    "l1": "symmetric L1 Chamfer (mean of both directions' mean distances), frame units",
+    "l1_sum": "L1 Chamfer, sum of both directions' mean distances, frame units",
+    "l2sq": "squared Chamfer (mean of both directions' mean squared distances), frame units squared",
+    "l2sq_sum": "squared Chamfer, sum of both directions' mean squared distances, frame units squared",
+}
+
+
 def units(result: EvalResult) -> dict[str, str | float]:
     """What every number means (written into the JSON and shown in the report)."""
     fr, st = result.frame, result.settings
+    mm = "*_mm columns in millimetres" if st.chamfer.startswith("l1") else "*_mm columns not lengths"
     return {
         "frame": fr.name,
         "units_per_metre": fr.units_per_metre,
-        "cd": "symmetric L1 Chamfer (mean of both directions), frame units; the paper and the "
-        "*_e2 columns print it x 10^-2, *_mm columns in millimetres",
+        "switches": {
+            "frame": st.frame,
+            "chamfer": st.chamfer,
+            "color_unit": st.color_unit,
+            "face_rule": st.face_rule,
+            "face_crop": st.crop_targets,
+        },  # fmt: skip
+        "cd": f"{CHAMFER_TEXT[st.chamfer]}; the paper and the *_e2 columns print it x 10^-2, {mm}",
         "fscore": f"percent at threshold {st.threshold} frame units = {fr.to_mm(st.threshold):.2f} mm "
         "(a point counts when d < threshold)",
-        "color": f"symmetric RGB L2 distance x {st.color_scale} (colours in [0, 1]); null / -- = not "
-        "applicable (FLAME has no colour)",
+        "color": f"symmetric RGB L2 distance x {st.color_scale} ({st.color_unit}; colours in [0, 1]); "
+        "null / -- = not applicable (FLAME has no colour)",
         "face": f"face region rule {st.face_rule!r}; "
         + ("both sets cropped" if st.crop_targets else "region queries, neighbours in the whole other set"),
     }
+
+
+def chamfer_mm(result: EvalResult, v: float) -> float:
+    """A Chamfer value in millimetres (NaN for the squared variants: not a length)."""
+    return result.frame.to_mm(v) if result.settings.chamfer.startswith("l1") else float("nan")
 
 
 def _json_safe(x):
@@ -89,7 +109,6 @@ def write_tables(result: EvalResult, out_dir: Path) -> dict[str, Path]:
     """Write ``evaluation.json``, ``evaluation.csv`` and ``evaluation_per_scan.csv`` into ``out_dir``."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    fr = result.frame
     paths = {
         "json": out_dir / "evaluation.json",
         "csv": out_dir / "evaluation.csv",
@@ -111,7 +130,7 @@ def write_tables(result: EvalResult, out_dir: Path) -> dict[str, Path]:
         w = csv.writer(fh)
         w.writerow(["method", "n_scans", *HEAD, "cd_full_mm", "cd_face_mm"])
         for method, m in result.means.items():
-            mm = [fmt(fr.to_mm(m["cd_full"]), 3), fmt(fr.to_mm(m["cd_face"]), 3)]
+            mm = [fmt(chamfer_mm(result, m["cd_full"]), 3), fmt(chamfer_mm(result, m["cd_face"]), 3)]
             w.writerow([method, result.n_scans[method], *_cells(m), *mm])
     with paths["per_scan_csv"].open("w", newline="") as fh:
         w = csv.writer(fh)
@@ -126,7 +145,10 @@ def print_table(console, result: EvalResult) -> None:
     from rich.table import Table
 
     fr, st = result.frame, result.settings
-    title = f"Scan fitting, {fr.name}; F-score at {st.threshold} = {fr.to_mm(st.threshold):.2f} mm"
+    title = (
+        f"Scan fitting, {fr.name}; Chamfer {st.chamfer}; F-score at {st.threshold} = "
+        f"{fr.to_mm(st.threshold):.2f} mm; colour {st.color_unit}; face {st.face_rule}"
+    )
     t = Table("Region", "Method", "Ch. x1e-2 (lower)", "F-Score % (higher)", "Color (lower)", title=title)
     for row in paper_rows(result):
         t.add_row(*row)
@@ -134,8 +156,8 @@ def print_table(console, result: EvalResult) -> None:
     for method, n in result.n_scans.items():
         m = result.means[method]
         console.print(
-            f"{method}: {n} scans; Chamfer full {fmt(fr.to_mm(m['cd_full']), 2)} mm, "
-            f"face {fmt(fr.to_mm(m['cd_face']), 2)} mm"
+            f"{method}: {n} scans; Chamfer full {fmt(chamfer_mm(result, m['cd_full']), 2)} mm, "
+            f"face {fmt(chamfer_mm(result, m['cd_face']), 2)} mm"
         )
     for note in result.notes:
         console.print(f"[yellow]{note}[/yellow]")

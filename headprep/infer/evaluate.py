@@ -12,9 +12,54 @@ Rows (methods), as in the paper's fitting comparison:
 Ground truth: the ``sample`` stage's area-uniform scan surface points ``surf_points`` and
 their colours ``surf_colors`` (training frame, [0, 1]), randomly subsampled to
 ``n_points`` when there are more. Metrics are those of :mod:`headprep.infer.metrics`
-(frame FLAME6, Chamfer x 10^-2 units, F-score in percent at 0.05 units = 8.33 mm, colour
-x 255), for the full avatar and the face region, averaged over the scans (the mean of
-per-scan values, as the paper's test-set means).
+(by default frame FLAME6, Chamfer x 10^-2 units, F-score in percent at 0.05 units = 8.33
+mm, colour x 255), for the full avatar and the face region, averaged over the scans (the
+mean of per-scan values, as the paper's test-set means).
+
+**Table-2 protocol switches** (:class:`EvalSettings`; ``headprep evaluate --frame
+--chamfer --color-unit --face-rule --face-crop``). The paper states none of them; the
+defaults are the readings under which its own FLAME row (full 4.883e-2 / 72.78 %, face
+1.755e-2 / 89.59 %) describes a plausible FLAME fit:
+
+============ ================================ ========== ==========================================
+switch       values                           default    why the default
+============ ================================ ========== ==========================================
+frame        ``flame6``: training frame        flame6     FLAME6: the FLAME row's Chamfer is 8.1 mm
+             (FLAME m x 6), ``flame_m``: FLAME            full / 2.9 mm face (FLAME has no hair or
+             metres, ``mm``: FLAME millimetres            shoulders; a good face fit); in metres it
+                                                          would be 49 / 18 mm, and the 0.05 threshold
+                                                          (5 cm) would put the face F-score near 100,
+                                                          not 89.59. GANHead fits in FLAME6 too.
+chamfer      ``l1``: (acc + comp) / 2,         l1         squared distances make the face row an RMS
+             ``l1_sum``: acc + comp,                      of 15.6 (l2sq_sum) to 22 mm (l2sq), no fit
+             ``l2sq`` / ``l2sq_sum``: the same            that scores 89.59 % within 8.3 mm. Between
+             with squared distances                       the L1 two the face row decides: a mean
+                                                          directional distance of 2.9 mm (l1) gives
+                                                          94-98 % within 8.3 mm for exponential to
+                                                          half-normal tails, 1.46 mm (l1_sum) gives
+                                                          99.7-100 %; the paper has 89.59 (heavier
+                                                          tail still, nearer l1). l1 is also
+                                                          Occupancy Networks' "Chamfer-L1".
+color_unit   ``8bit`` (x 255), ``percent``     8bit       the table's 6.4-8.8 exceed the largest
+             (x 100), ``unit`` (x 1),                     possible RGB distance in [0, 1] (1.73)
+             ``signed`` (x 2, [-1, 1])                    and in [-1, 1] (3.46); 8-bit levels (2.5-
+                                                          3.5 % of full scale) and percent both fit;
+                                                          8-bit is how images store colour.
+face_rule    ``flame_face``, ``z_half``        flame_face one region for every method, taken from
+                                                          the scan's fitted FLAME (FLAME's own face
+                                                          mask); z_half is GANHead's *sampling*
+                                                          rule (more samples in front), which takes
+                                                          in ears, forehead and hair in front.
+face_crop    False: region queries against     False      a face point next to the region border is
+             the whole other set; True: both              not charged for a neighbour just outside.
+             sets cropped first
+============ ================================ ========== ==========================================
+
+The frame is a scale of the training frame (:attr:`~headprep.infer.metrics.EvalFrame.from_train`):
+the point sets are scaled after the face masks are found (in the training frame, where
+``z_half`` is defined), and ``threshold`` is in the chosen frame's units (the paper's
+0.05 read in that frame). ``l2sq`` Chamfers are in squared frame units (their ``*_mm``
+columns are not lengths). Every result records the switches.
 
 Face region (``face_rule``): ``"flame_face"`` (default): a point whose nearest vertex of
 the scan's fitted FLAME mesh (training frame) lies in the FLAME ``face`` mask;
@@ -62,14 +107,19 @@ REGIONS = ("full", "face")
 COLUMNS = ("cd_full", "cd_face", "fscore_full", "fscore_face", "color_full", "color_face")
 
 
+FACE_RULES = ("flame_face", "z_half")
+
+
 @dataclass(frozen=True)
 class EvalSettings:
-    """Evaluation settings (recorded in ``evaluation.json``).
+    """Evaluation settings (recorded in ``evaluation.json``; the switches: module docstring).
 
     Attributes:
         n_points: points per set and scan (scan samples are subsampled, meshes sampled).
-        threshold: F-score threshold, training-frame units (0.05 = 8.33 mm).
-        color_scale: colour distances are multiplied by it (colours in [0, 1]; 255 = 8-bit).
+        threshold: F-score threshold in ``frame`` units (0.05 FLAME6 units = 8.33 mm).
+        frame: "flame6", "flame_m" or "mm" (:data:`headprep.infer.metrics.FRAMES`).
+        chamfer: "l1", "l1_sum", "l2sq" or "l2sq_sum" (:func:`headprep.infer.metrics.chamfer_of`).
+        color_unit: "8bit", "percent", "unit" or "signed" (:data:`headprep.infer.metrics.COLOR_UNITS`).
         face_rule: "flame_face" or "z_half" (module docstring).
         crop_targets: face metrics with both sets cropped (True) or region queries only.
         flame_drop_regions: FLAME mask regions left out of the FLAME row's mesh.
@@ -79,12 +129,36 @@ class EvalSettings:
 
     n_points: int = 100_000
     threshold: float = M.DEFAULT_THRESHOLD
-    color_scale: float = M.DEFAULT_COLOR_SCALE
+    frame: Literal["flame6", "flame_m", "mm"] = "flame6"
+    chamfer: Literal["l1", "l1_sum", "l2sq", "l2sq_sum"] = "l1"
+    color_unit: Literal["8bit", "percent", "unit", "signed"] = "8bit"
     face_rule: Literal["flame_face", "z_half"] = "flame_face"
     crop_targets: bool = False
     flame_drop_regions: tuple[str, ...] = ()
     seed: int = 0
     latest: bool = False
+
+    def __post_init__(self) -> None:
+        for name, allowed in (
+            ("frame", tuple(M.FRAMES)),
+            ("chamfer", M.CHAMFER_VARIANTS),
+            ("color_unit", tuple(M.COLOR_UNITS)),
+            ("face_rule", FACE_RULES),
+        ):
+            if getattr(self, name) not in allowed:
+                raise HeadprepError(
+                    "E902", f"evaluate {name} {getattr(self, name)!r}", f"one of {', '.join(allowed)}"
+                )
+
+    @property
+    def color_scale(self) -> float:
+        """Factor on RGB distances of colours in [0, 1] (255 for ``8bit``)."""
+        return M.COLOR_UNITS[self.color_unit]
+
+    @property
+    def eval_frame(self) -> M.EvalFrame:
+        """The :class:`~headprep.infer.metrics.EvalFrame` of ``frame``."""
+        return M.FRAMES[self.frame]
 
 
 @dataclass
@@ -252,16 +326,21 @@ def evaluate_scan(
     if recon is not None:
         methods[METHOD_MODEL] = recon
     out = {}
-    gt_mask = face_mask(settings, gt, flame_train, face_ids, gt)
+    gt_mask = face_mask(settings, gt, flame_train, face_ids, gt)  # masks in the training frame
+    k = settings.eval_frame.from_train  # then lengths in the chosen frame
+    kw = dict(
+        threshold=settings.threshold,
+        color_scale=settings.color_scale,
+        crop_targets=settings.crop_targets,
+        chamfer_variant=settings.chamfer,
+    )
     for name, (pts, cols) in methods.items():
         mask = face_mask(settings, pts, flame_train, face_ids, gt)
-        kw = dict(
-            threshold=settings.threshold, color_scale=settings.color_scale, crop_targets=settings.crop_targets
-        )
+        p, g = k * np.asarray(pts, np.float64), k * gt
         out[name] = {
-            "full": M.region_metrics(pts, gt, pred_colors=cols, gt_colors=gt_c, **kw),
+            "full": M.region_metrics(p, g, pred_colors=cols, gt_colors=gt_c, **kw),
             "face": M.region_metrics(
-                pts, gt, pred_colors=cols, gt_colors=gt_c, pred_mask=mask, gt_mask=gt_mask, **kw
+                p, g, pred_colors=cols, gt_colors=gt_c, pred_mask=mask, gt_mask=gt_mask, **kw
             ),
         }
     return out
@@ -300,7 +379,9 @@ def evaluate(
     from headprep.stages.sample import Output as SampleOutput
 
     cache = Cache(cache_root)
-    result = EvalResult(settings, M.EvalFrame(), recon_dir=None if recon_dir is None else str(recon_dir))
+    result = EvalResult(
+        settings, settings.eval_frame, recon_dir=None if recon_dir is None else str(recon_dir)
+    )
     if flame is None and settings.face_rule == "flame_face":
         from headprep.flame.source import get_flame
 

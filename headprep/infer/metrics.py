@@ -38,6 +38,11 @@ use (each choice is an explicit parameter or documented convention below):
   charged for a neighbour that lies just outside it; ``crop_targets=True`` crops both
   sets to the region first.
 
+The other readings are switches (what :mod:`headprep.infer.evaluate` exposes, with the
+defaults argued there): :data:`FRAMES` (``flame6`` default, ``flame_m``, ``mm``),
+:data:`CHAMFER_VARIANTS` (``l1`` default, ``l1_sum``, ``l2sq``, ``l2sq_sum``) and
+:data:`COLOR_UNITS` (``8bit`` default, ``percent``, ``unit``, ``signed``).
+
 Nearest neighbours: :class:`scipy.spatial.cKDTree` (exact, float64). Points are compared
 as given; sampling density sets a floor (two independent samplings of the same surface
 have a Chamfer of about half the mean point spacing).
@@ -53,6 +58,14 @@ from scipy.spatial import cKDTree
 DEFAULT_THRESHOLD = 0.05  # F-score threshold, evaluation-frame units (FLAME6: 8.33 mm)
 DEFAULT_COLOR_SCALE = 255.0  # colour distance in 8-bit levels (colours given in [0, 1])
 FLAME6_UNITS_PER_METRE = 6.0  # GANHead's training frame: FLAME metres x 6
+# Chamfer variants from the directional nearest-neighbour distances d_pg (reconstruction ->
+# ground truth) and d_gp: the mean of the two means (default), their sum, and the same with
+# squared distances (then the value is in frame units squared).
+CHAMFER_VARIANTS = ("l1", "l1_sum", "l2sq", "l2sq_sum")
+# Colour unit -> factor on the RGB distance of colours in [0, 1]: 8-bit levels (default),
+# percent of full scale, [0, 1] itself, and [-1, 1] (the reference trainer's colour range,
+# without its per-scan min-max normalisation).
+COLOR_UNITS = {"8bit": 255.0, "percent": 100.0, "unit": 1.0, "signed": 2.0}
 
 
 @dataclass(frozen=True)
@@ -75,13 +88,37 @@ class EvalFrame:
         """Millimetres as a length of this frame."""
         return float(mm) * self.units_per_metre / 1000.0
 
+    @property
+    def from_train(self) -> float:
+        """Lengths of this frame per training-frame (FLAME6) length: the frames differ by a
+        scale (and a shift, which no distance sees)."""
+        return self.units_per_metre / FLAME6_UNITS_PER_METRE
+
+
+# The frames lengths can be measured in (each a scale of the training frame).
+FRAMES = {
+    "flame6": EvalFrame(),
+    "flame_m": EvalFrame("FLAME frame (metres)", 1.0),
+    "mm": EvalFrame("FLAME frame in millimetres", 1000.0),
+}
+
+
+def chamfer_of(d_pg: np.ndarray, d_gp: np.ndarray, variant: str = "l1") -> float:
+    """A Chamfer variant (:data:`CHAMFER_VARIANTS`) of the two directional distance arrays."""
+    if variant not in CHAMFER_VARIANTS:
+        raise ValueError(f"Chamfer variant {variant!r}: one of {', '.join(CHAMFER_VARIANTS)}")
+    power = 2 if variant.startswith("l2sq") else 1
+    a, b = _mean(np.asarray(d_pg) ** power), _mean(np.asarray(d_gp) ** power)
+    return a + b if variant.endswith("_sum") else 0.5 * (a + b)
+
 
 @dataclass(frozen=True)
 class RegionMetrics:
     """Metrics of one region (lengths in evaluation-frame units; NaN = not applicable).
 
     Attributes:
-        chamfer: symmetric L1 Chamfer distance, ``(acc + comp) / 2``.
+        chamfer: symmetric Chamfer distance, by default L1 ``(acc + comp) / 2`` (the
+            variant is the caller's: :func:`chamfer_of`).
         accuracy: mean distance of the reconstruction's points to the ground truth.
         completeness: mean distance of the ground truth's points to the reconstruction.
         fscore: F-score in percent at ``threshold``.
@@ -142,9 +179,10 @@ def fscore_from_distances(
     return f, p, r
 
 
-def chamfer(pred: np.ndarray, gt: np.ndarray) -> float:
-    """Symmetric L1 Chamfer distance ``(mean_p d(p, G) + mean_g d(g, P)) / 2`` (units of the points)."""
-    return region_metrics(pred, gt).chamfer
+def chamfer(pred: np.ndarray, gt: np.ndarray, variant: str = "l1") -> float:
+    """Symmetric Chamfer distance, by default L1 ``(mean_p d(p, G) + mean_g d(g, P)) / 2``
+    (units of the points; squared units for the ``l2sq`` variants)."""
+    return region_metrics(pred, gt, chamfer_variant=variant).chamfer
 
 
 def fscore(pred: np.ndarray, gt: np.ndarray, threshold: float = DEFAULT_THRESHOLD) -> float:
@@ -177,6 +215,7 @@ def region_metrics(
     threshold: float = DEFAULT_THRESHOLD,
     color_scale: float = DEFAULT_COLOR_SCALE,
     crop_targets: bool = False,
+    chamfer_variant: str = "l1",
 ) -> RegionMetrics:
     """All metrics of one region.
 
@@ -189,6 +228,8 @@ def region_metrics(
         color_scale: multiplies colour distances (255: 8-bit levels).
         crop_targets: False: region queries, nearest neighbours in the whole other set;
             True: both sets cropped to the region first.
+        chamfer_variant: one of :data:`CHAMFER_VARIANTS` (``accuracy`` / ``completeness``
+            stay the L1 means).
 
     Returns:
         :class:`RegionMetrics`.
@@ -213,7 +254,7 @@ def region_metrics(
         b = np.linalg.norm(gc[g_idx] - pc[p_targets[j_gp]], axis=1)
         color = color_scale * 0.5 * (float(a.mean()) + float(b.mean()))
     return RegionMetrics(
-        chamfer=0.5 * (acc + comp),
+        chamfer=chamfer_of(d_pg, d_gp, chamfer_variant),
         accuracy=acc,
         completeness=comp,
         fscore=f,

@@ -2,8 +2,9 @@
 
 import importlib
 
-STAGE_ORDER = ("render", "landmarks", "fit-flame", "sample", "skin-targets")
+STAGE_ORDER = ("clean", "render", "landmarks", "fit-flame", "sample", "skin-targets")
 _MODULES = {
+    "clean": "headprep.stages.clean",
     "render": "headprep.stages.render",
     "landmarks": "headprep.stages.landmarks",
     "fit-flame": "headprep.stages.fit_flame",
@@ -20,3 +21,26 @@ def get_spec(name: str):
 
 def built_stages() -> list[str]:
     return [s for s in STAGE_ORDER if get_spec(s) is not None]
+
+
+def with_implicit(stages: list[str], spec_of=None) -> list[str]:
+    """``stages`` with the implicit stages (``StageSpec.implicit``: clean) that one of them
+    depends on, directly or not, put first: ``headprep render`` cleans the scan first (a
+    cached clean is a skip), as ``headprep run --until render`` does."""
+    spec_of = spec_of or get_spec
+    seen: set[str] = set()
+
+    def visit(name: str) -> None:
+        spec = spec_of(name)
+        if spec is None or name in seen:
+            return
+        seen.add(name)
+        for up in spec.upstream:
+            visit(up)
+
+    for s in stages:
+        visit(s)
+    extra = [
+        s for s in STAGE_ORDER if s in seen and s not in stages and getattr(spec_of(s), "implicit", False)
+    ]
+    return extra + [s for s in stages if s not in extra]

@@ -51,3 +51,8 @@ class StageSpec:
     needs_flame: bool
     output_cls: type
     run: Callable
+    # which mesh `run` gets (headprep.stages.clean.scan_for): "working" (the decimated copy
+    # above clean.face_budget: render, landmarks, fit-flame), "full" (the full-resolution
+    # cleaned scan: sample, skin-targets) or "raw" (the manifest's file: clean itself)
+    scan: str = "working"
+    implicit: bool = False  # run before a requested stage that depends on it (clean)

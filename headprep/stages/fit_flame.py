@@ -47,7 +47,7 @@ from headprep.geometry.frames import apply
 from headprep.stages.base import StageConfig, StageSpec
 
 LOG = logging.getLogger("headprep")
-STAGE_VERSION = 1
+STAGE_VERSION = 2  # 2: artifact.npz deflated (same arrays)
 
 
 def _f(default, description: str, **kw):
@@ -258,7 +258,8 @@ class Output:
         import trimesh
 
         dir = Path(dir)
-        save_npz(dir / "artifact.npz", {k: np.asarray(getattr(self, k)) for k in ARRAY_FIELDS})
+        # deflated (issue 16): the FLAME faces and float64 arrays shrink to a third, exactly
+        save_npz(dir / "artifact.npz", {k: np.asarray(getattr(self, k)) for k in ARRAY_FIELDS}, compress=True)
         meta = {k: getattr(self, k) for k in SCALAR_FIELDS}
         meta.update(
             flags=list(self.flags),

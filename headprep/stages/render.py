@@ -24,6 +24,18 @@ the camera, is kept (``axes_source = "probe"``, scores in ``output.json``).
 Backends: see :mod:`headprep.render_backends` (``auto`` = pyrender when an OpenGL context
 can be made, else the embree ray caster).
 
+Storage (issue 16): ``rgb_lit.webp`` / ``rgb_unlit.webp`` (lossless WebP, views one under the
+other: exact), and in ``artifact.npz`` (deflated) ``mask`` as bits (exact), ``depth`` on a grid of
+2^(e-13) scan units behind each view's nearest depth, e = floor(log2(largest depth)), stored
+as 16-bit differences along rows (error <= 2^-14 of the largest depth whatever the unit:
+<= 0.031 mm on the demo scans at 0.9 m, against the landmarks stage's depth tests of 3-10 mm,
+its only reader; about as many bytes as float16 depth, which errs by 0.25 mm there),
+``K`` / ``c2w`` float64 (exact).
+``normal``, ``face_id`` and ``bary`` are computed but stored only when named in
+``render.keep`` (nothing downstream reads them; the landmarks stage casts its own rays), so
+in a loaded Output they are None unless kept; kept, they are exact (normal float16 as
+computed).
+
 Error codes:
     E610 ``backend = "pyrender"`` but no OpenGL context can be made.
     E614 the scan is not visible in any view (empty renders).
@@ -40,7 +52,16 @@ import numpy as np
 from pydantic import Field
 
 from headprep import render_backends as rb
-from headprep.artifacts import load_npz, read_json, save_npz, write_json
+from headprep.artifacts import (
+    load_npz,
+    pack_bool,
+    read_image_stack,
+    read_json,
+    save_npz,
+    unpack_bool,
+    write_image_stack,
+    write_json,
+)
 from headprep.errors import ContractError, StageError
 from headprep.geometry import cameras
 from headprep.geometry.frames import axis_vector
@@ -49,7 +70,9 @@ from headprep.scan import Scan
 from headprep.stages.base import StageConfig, StageSpec
 
 LOG = logging.getLogger("headprep")
-STAGE_VERSION = 3  # 3: framing from the geometry, depth in scan units
+STAGE_VERSION = 4  # 3: framing from the geometry, depth in scan units; 4: compact storage
+OPTIONAL = ("normal", "face_id", "bary")  # stored only when named in Config.keep
+QA_TILE = 160  # px per view in qa_render.png (the views themselves are in rgb_*.webp)
 AXES = ("+x", "-x", "+y", "-y", "+z", "-z")
 HEAD_CAP_RATIO = 0.9  # the crown is the full head's width this far below the top (x width)
 
@@ -86,8 +109,16 @@ class Config(StageConfig):
         256, ge=64, le=4096, description="image size (px) of the orientation probe renders"
     )
     probe_upsample: int = Field(1, ge=0, le=3, description="dlib upsampling in the orientation probe")
+    keep: tuple[Literal["normal", "face_id", "bary"], ...] = Field(
+        (),
+        max_length=3,
+        description="optional per-pixel arrays to store as well (nothing downstream reads them; "
+        "about 40 MB a scan at the defaults)",
+    )
     compress: bool = Field(
-        False, description="deflate artifact.npz (smaller, slower)", json_schema_extra={"cache": False}
+        False,
+        description="deflate all of artifact.npz at zlib level 6 instead of 1 (a little smaller, slower)",
+        json_schema_extra={"cache": False},
     )
 
 
@@ -95,7 +126,7 @@ class Config(StageConfig):
 class Output:
     """Rendered views of one scan. V views, square images of S px."""
 
-    VERSION: ClassVar[int] = 2
+    VERSION: ClassVar[int] = 3
     scan_id: str
     unit: str  # the scan's unit ("mm", "cm", "m"): camera centres below are in it
     rgb_lit: np.ndarray  # (V, S, S, 3) uint8, albedo under the camera head-light
@@ -103,11 +134,12 @@ class Output:
     depth: (
         np.ndarray
     )  # (V, S, S) float32, camera-frame z in SCAN UNITS of the face_id/bary point, 0 = background
-    normal: np.ndarray  # (V, S, S, 3) float16 unit normals, scan frame, towards the camera; 0 = none
+    normal: np.ndarray | None  # (V, S, S, 3) float16 unit normals, scan frame, towards the camera;
+    #   0 = none (None when loaded and not in Config.keep)
     mask: np.ndarray  # (V, S, S) bool, pixel covered by the scan (pyrender: GL coverage; a few
     #   silhouette pixels there have face_id -1 and the raster depth)
-    face_id: np.ndarray  # (V, S, S) int32 scan face under the pixel centre, -1 = background
-    bary: np.ndarray  # (V, S, S, 3) float32 barycentrics of the pixel-centre hit on face_id
+    face_id: np.ndarray | None  # (V, S, S) int32 scan face under the pixel centre, -1 = background
+    bary: np.ndarray | None  # (V, S, S, 3) float32 barycentrics of the pixel-centre hit on face_id
     K: np.ndarray  # (V, 3, 3) float64 intrinsics, pixels, OpenCV (pixel centres at integers)
     c2w: np.ndarray  # (V, 4, 4) float64 OpenCV camera-to-world, scan frame, scan units
     yaw_deg: np.ndarray  # (V,) float64
@@ -123,6 +155,7 @@ class Output:
     n_faces: int = 0
     warnings: tuple[str, ...] = ()  # the Scan's load warnings plus this stage's
     compress: bool = False
+    keep: tuple[str, ...] = ()  # optional arrays (OPTIONAL) that save() stores
 
     _ARRAYS: ClassVar[tuple[str, ...]] = (
         "rgb_lit",
@@ -169,26 +202,45 @@ class Output:
         }
         for name in self._ARRAYS:
             arr = getattr(self, name)
-            if arr.dtype != self._DTYPES[name] or arr.shape != shapes[name]:
+            if arr is None and name in OPTIONAL:
+                continue
+            if arr is None or arr.dtype != self._DTYPES[name] or arr.shape != shapes[name]:
                 raise ContractError(
                     f"[E301] render.Output.{name} of scan {self.scan_id!r}: expected "
                     f"{np.dtype(self._DTYPES[name])} {shapes[name]}, got {arr.dtype} {arr.shape}"
                 )
-        if (self.face_id < -1).any() or (self.face_id >= max(self.n_faces, 1)).any():
-            raise ContractError(
-                f"[E301] render.Output.face_id of scan {self.scan_id!r}: ids outside [-1, {self.n_faces})"
-            )
         if (self.depth < 0).any() or not np.isfinite(self.depth).all():
             raise ContractError(
                 f"[E301] render.Output.depth of scan {self.scan_id!r}: negative or non-finite"
+            )
+        if self.face_id is None:
+            return
+        if (self.face_id < -1).any() or (self.face_id >= max(self.n_faces, 1)).any():
+            raise ContractError(
+                f"[E301] render.Output.face_id of scan {self.scan_id!r}: ids outside [-1, {self.n_faces})"
             )
         if ((self.face_id >= 0) & ~self.mask).any():
             raise ContractError(f"[E301] render.Output of scan {self.scan_id!r}: face ids outside the mask")
 
     def save(self, dir: Path) -> None:
-        """Write ``artifact.npz``, ``output.json`` and ``qa_render.png`` into ``dir``."""
+        """Write ``rgb_lit.webp``, ``rgb_unlit.webp``, ``artifact.npz``, ``output.json`` and
+        ``qa_render.png`` into ``dir`` (storage: module docstring)."""
         dir = Path(dir)
-        save_npz(dir / "artifact.npz", {k: getattr(self, k) for k in self._ARRAYS}, compress=self.compress)
+        files = {k: write_image_stack(dir, k, getattr(self, k)) for k in ("rgb_lit", "rgb_unlit")}
+        base, step, steps = encode_depth(self.depth)
+        arrays = {
+            "depth_base": base,
+            "depth_step": np.array(step),
+            "depth_steps": steps,
+            "mask_bits": pack_bool(self.mask),
+            "shape": np.array(self.mask.shape, dtype=np.int64),
+            **{n: getattr(self, n) for n in ("K", "c2w", "yaw_deg", "pitch_deg")},
+        }
+        keep = [n for n in OPTIONAL if n in self.keep and getattr(self, n) is not None]
+        arrays.update({n: getattr(self, n) for n in keep})
+        # depth steps and mask bits are smooth: zlib level 6 takes a sixth off them
+        smooth = {"depth_steps": 6, "mask_bits": 6}
+        save_npz(dir / "artifact.npz", arrays, compress=True, level=6 if self.compress else 1, levels=smooth)
         meta = {
             k: getattr(self, k)
             for k in (
@@ -209,6 +261,14 @@ class Output:
             probe_scores=self.probe_scores,
             warnings=list(self.warnings),
             version=self.VERSION,
+            keep=keep,
+            storage={
+                **{n: f"{files[n]}: lossless WebP, views one under the other" for n in files},
+                "depth": "depth_base (per view) + (q - 1) x depth_step, q = cumsum of depth_steps "
+                "along rows (uint16); q = 0: background",
+                "mask": "bits",
+                **{n: "as computed" for n in keep},
+            },
             frames={
                 "depth": "camera-frame z, scan units",
                 "normal": "scan frame",
@@ -221,15 +281,25 @@ class Output:
         write_png(
             dir / "qa_render.png",
             contact_sheet(
-                list(self.rgb_lit) + list(self.rgb_unlit), labels, cols=len(self.view_names), tile=192
+                list(self.rgb_lit) + list(self.rgb_unlit), labels, cols=len(self.view_names), tile=QA_TILE
             ),
         )
 
     @classmethod
     def load(cls, dir: Path) -> Output:
         dir = Path(dir)
-        arrays = load_npz(dir / "artifact.npz")
+        arrays = dict(load_npz(dir / "artifact.npz"))
         meta = read_json(dir / "output.json")
+        n = len(meta["view_names"])
+        if "rgb_lit" not in arrays:  # VERSION 3: compact storage (module docstring)
+            shape = tuple(int(x) for x in arrays.pop("shape"))
+            step = float(arrays.pop("depth_step"))
+            arrays["depth"] = decode_depth(arrays.pop("depth_base"), step, arrays.pop("depth_steps"))
+            arrays["mask"] = unpack_bool(arrays.pop("mask_bits"), shape)
+            for name in ("rgb_lit", "rgb_unlit"):
+                arrays[name] = read_image_stack(dir, name, n)
+        for name in OPTIONAL:
+            arrays.setdefault(name, None)
         return cls(
             scan_id=meta["scan_id"],
             unit=meta["unit"],
@@ -244,8 +314,34 @@ class Output:
             n_faces=meta["n_faces"],
             warnings=tuple(meta["warnings"]),
             compress=meta["compress"],
+            keep=tuple(meta.get("keep", OPTIONAL)),
             **{k: arrays[k] for k in cls._ARRAYS},
         )
+
+
+DEPTH_BITS = 13  # grid step = 2^(e - DEPTH_BITS), e = floor(log2(largest depth))
+
+
+def encode_depth(depth: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
+    """(V, S, S) depth -> (base (V,) float64: each view's nearest depth, step, (V, S, S) uint16
+    differences along rows of q = 1 + round((depth - base) / step), 0 = background). The step
+    is a power of two below the largest depth (any unit); q < 2^14 fits 16 bits; the row
+    differences make smooth depth compress like float16 at an eighth of its error."""
+    d = np.asarray(depth, dtype=np.float64)
+    fg = d > 0
+    if not fg.any():
+        return np.zeros(len(d)), 1.0, np.zeros(d.shape, dtype=np.uint16)
+    step = float(2.0 ** (np.floor(np.log2(d.max())) - DEPTH_BITS))
+    near = np.where(fg, d, np.inf).reshape(len(d), -1).min(1)
+    base = np.where(np.isfinite(near), near, 0.0)
+    q = np.where(fg, np.rint((d - base[:, None, None]) / step) + 1, 0).astype(np.uint16)
+    return base, step, np.diff(q, axis=2, prepend=np.uint16(0))  # uint16: wraps, exactly undone
+
+
+def decode_depth(base: np.ndarray, step: float, steps: np.ndarray) -> np.ndarray:
+    """float32 depth of :func:`encode_depth` (0 = background)."""
+    q = np.cumsum(steps, axis=2, dtype=np.uint16).astype(np.float64)
+    return np.where(q > 0, base[:, None, None] + (q - 1) * step, 0.0).astype(np.float32)
 
 
 @dataclass(frozen=True)
@@ -271,6 +367,8 @@ def head_region_height(height: np.ndarray, across: np.ndarray, ratio: float) -> 
     width = np.maximum.accumulate(a) - np.minimum.accumulate(a)
     ok = np.flatnonzero((h >= HEAD_CAP_RATIO * width) & (h >= 0.2 * h[-1]))
     head_width = width[ok[0]] if len(ok) else width[-1]
+    if head_width <= 0.0:  # a flat sheet seen edge-on from this axis pair: frame all of it
+        return float(h[-1])
     return float(min(ratio * head_width, h[-1]))
 
 
@@ -288,6 +386,8 @@ def frame_head(scan: Scan, up: str, forward: str, cfg: Config) -> Framing:
     mid = 0.5 * (lo + hi)
     target = mid[0] * left + mid[1] * u + mid[2] * f
     half = cfg.margin * 0.5 * max(hi[0] - lo[0], hi[1] - lo[1])
+    if not half > 0.0:  # a degenerate region (one point, a line along the view): the whole scan
+        half = cfg.margin * 0.5 * max(float(np.ptp(v, axis=0).max()), 1e-12)
     distance = 0.5 * (hi[2] - lo[2]) + half / np.tan(np.deg2rad(cfg.fov_deg) / 2.0)
     return Framing(target, float(distance), u, f)
 
@@ -441,6 +541,7 @@ def run(
         n_faces=len(scan.faces),
         warnings=tuple(warnings),
         compress=cfg.compress,
+        keep=tuple(cfg.keep),
     )
 
 
@@ -448,7 +549,7 @@ SPEC = StageSpec(
     name="render",
     config_key="render",
     version=STAGE_VERSION,
-    upstream=(),
+    upstream=("clean",),  # its key holds clean's; the runner passes clean's working copy
     needs_flame=False,
     output_cls=Output,
     run=run,

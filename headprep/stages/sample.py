@@ -32,6 +32,16 @@ parameters (``6 transl`` included).
 4. **QA**: ``qa_sample.png`` (views, normals, a winding-number slice through J0 and the
    near-surface points next to it).
 
+Storage (issue 16): occupancy points are drawn, then snapped to a 16-bit grid over their
+bounding box (step = extent / 65535 per axis, about 8 um in the scan at the defaults)
+*before* they are labelled, so the stored points and labels agree exactly; they are stored
+as the grid steps. Views as lossless WebP, masks and labels as bits, surface face ids as
+int32, ``surf_points`` float32: all exact. ``surf_colors`` (float16, error <= 2^-12),
+``surf_normals`` (float16, renormalised on load, <= 1e-3 a component), ``occ_winding``
+(float16, <= 2^-10; stored only with ``sample.keep = ["occ_winding"]``, else None when loaded:
+nothing downstream reads it) and ``qa_slice`` (float16) are within
+:data:`headprep.tolerances.STORE`.
+
 Error codes: E661 no FLAME model passed; E662 fit and FLAME model disagree; E663 a
 near-surface region is empty; E664 ``flame_face`` needs the model's ``face`` mask.
 """
@@ -48,7 +58,19 @@ from pydantic import Field
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from headprep.artifacts import load_npz, read_json, save_npz, write_json
+from headprep.artifacts import (
+    box_grid,
+    from_grid,
+    load_npz,
+    pack_bool,
+    read_image_stack,
+    read_json,
+    save_npz,
+    to_grid,
+    unpack_bool,
+    write_image_stack,
+    write_json,
+)
 from headprep.errors import ContractError, StageError
 from headprep.geometry.frames import apply, flame_to_train
 from headprep.geometry.mesh_sampling import bary_points, face_areas_normals, sample_area, vertex_normals
@@ -60,7 +82,7 @@ from headprep.stages.fit_check import fitted_vertices
 from headprep.stages.sample_qa import qa_sample_image
 
 LOG = logging.getLogger("headprep")
-STAGE_VERSION = 1
+STAGE_VERSION = 2  # 2: occupancy points on a 16-bit grid, compact storage
 FRAME = "training (FLAME6: 6 x FLAME metres, template z-range centred)"
 MAX_POINTS = 10_000_000  # upper bound of every point count below (memory: ~40 bytes a point)
 
@@ -104,17 +126,25 @@ class Config(StageConfig):
         1.0, gt=0, description="half-width of the orthographic window (training units)"
     )
     qa_slice_size: int = Field(128, ge=8, le=2048, description="resolution of the QA winding-number slice")
+    keep: tuple[Literal["occ_winding"], ...] = Field(
+        (),
+        max_length=1,
+        description="optional arrays to store as well: 'occ_winding' (the labels' winding numbers, "
+        "float16; nothing downstream reads them)",
+    )
 
 
 @dataclass(frozen=True)
 class Output:
     """Training samples of one scan. Arrays in the training frame unless stated."""
 
-    VERSION: ClassVar[int] = 1
+    VERSION: ClassVar[int] = 2
 
     occ_points: np.ndarray  # (N, 3) float32 occupancy points, training frame; face, rest, uniform
+    #   (on a 16-bit grid over their box: module docstring, "Storage")
     occ_labels: np.ndarray  # (N,) uint8 1 = inside the scan (winding number > inside_threshold)
-    occ_winding: np.ndarray  # (N,) float32 orientation-corrected generalised winding number
+    occ_winding: np.ndarray | None  # (N,) float32 orientation-corrected generalised winding number
+    #   (None when loaded and not in Config.keep)
     surf_points: np.ndarray  # (M, 3) float32 points on the scan surface, training frame
     surf_normals: np.ndarray  # (M, 3) float32 unit outward face normals of the sampled triangles
     surf_colors: np.ndarray  # (M, 3) float32 unlit colour in [0, 1] (texture at the point's UV)
@@ -136,6 +166,9 @@ class Output:
     orientation_sign: float  # +1 if the scan's triangles face outwards, -1 if inwards (corrected)
     inside_threshold: float  # winding-number threshold of occ_labels
     view_extent: float  # half-width of the orthographic view window, training units
+    occ_grid: np.ndarray | None = None  # (2, 3) float64 [lo; step] of occ_points' 16-bit grid,
+    #   training units (None: built by hand; save() then puts the points on their box's grid)
+    keep: tuple[str, ...] = ()  # optional arrays save() stores ("occ_winding")
     frame: str = FRAME
     inside_test: str = "igl.fast_winding_number"
     normal_kind: str = "surface: face normal of the sampled triangle; views: interpolated vertex normal"
@@ -150,7 +183,8 @@ class Output:
             ),
             (self.occ_labels.shape == (n,) and self.occ_labels.dtype == np.uint8, "occ_labels (N,) uint8"),
             (
-                self.occ_winding.shape == (n,) and self.occ_winding.dtype == np.float32,
+                self.occ_winding is None
+                or (self.occ_winding.shape == (n,) and self.occ_winding.dtype == np.float32),
                 "occ_winding (N,) float32",
             ),
             (self.surf_points.shape == (m, 3) and self.surf_points.dtype == np.float32, "surf_points (M, 3)"),
@@ -193,30 +227,66 @@ class Output:
             raise ContractError("[E301] sample Output.surf_colors: expected values in [0, 1]", "")
 
     def save(self, dir: Path) -> None:
-        """Write ``artifact.npz`` (arrays), ``output.json`` (scalars) and ``qa_sample.png``."""
+        """Write ``artifact.npz`` (arrays, compact: module docstring), ``view_rgb.webp``,
+        ``view_normal.webp``, ``output.json`` (scalars) and ``qa_sample.png``."""
         from headprep.qa_images import write_png
 
         dir = Path(dir)
         arrays, scalars = {}, {"VERSION": self.VERSION}
         for f in fields(self):
             value = getattr(self, f.name)
-            (arrays if isinstance(value, np.ndarray) else scalars)[f.name] = value
-        save_npz(dir / "artifact.npz", arrays)
+            if f.name == "keep":
+                scalars[f.name] = list(value)
+            elif f.name != "occ_grid" and (f.name != "occ_winding" or "occ_winding" in self.keep):
+                (arrays if isinstance(value, np.ndarray) else scalars)[f.name] = value
+        for name in ("view_rgb", "view_normal"):
+            write_image_stack(dir, name, arrays.pop(name))
+        grid = box_grid(self.occ_points) if self.occ_grid is None else self.occ_grid
+        arrays.update(
+            occ_grid=grid,
+            occ_q=to_grid(arrays.pop("occ_points"), grid),
+            occ_label_bits=pack_bool(arrays.pop("occ_labels")),
+            view_mask_bits=pack_bool(arrays.pop("view_mask")),
+            view_mask_shape=np.array(self.view_mask.shape, dtype=np.int64),
+            surf_face_ids=self.surf_face_ids.astype(np.int32),
+            **{k: arrays[k].astype(np.float16) for k in _FLOAT16 if arrays.get(k) is not None},
+        )
+        # the occupancy grid steps are noise to deflate: stored (no time, 0.1 % more bytes)
+        save_npz(dir / "artifact.npz", arrays, compress=True, levels={"occ_q": 0})
         write_json(dir / "output.json", scalars)
         write_png(dir / "qa_sample.png", qa_sample_image(self))
 
     @classmethod
     def load(cls, dir: Path) -> Output:
         dir = Path(dir)
-        arrays = load_npz(dir / "artifact.npz")
+        arrays = dict(load_npz(dir / "artifact.npz"))
         scalars = read_json(dir / "output.json")
         version = scalars.pop("VERSION", None)
-        if version != cls.VERSION:
+        if version not in (1, cls.VERSION):
             raise ContractError(
                 f"[E301] sample Output in {dir}: version {version}, expected {cls.VERSION}",
                 "re-run 'headprep sample --force'",
             )
-        return cls(**arrays, **scalars)
+        if version == cls.VERSION:
+            n = int(arrays["view_mask_shape"][0])
+            for name in ("view_rgb", "view_normal"):
+                arrays[name] = read_image_stack(dir, name, n)
+            arrays["occ_points"] = from_grid(arrays.pop("occ_q"), arrays["occ_grid"])
+            n_occ = len(arrays["occ_points"])
+            arrays["occ_labels"] = unpack_bool(arrays.pop("occ_label_bits"), (n_occ,)).astype(np.uint8)
+            arrays["view_mask"] = unpack_bool(arrays.pop("view_mask_bits"), arrays.pop("view_mask_shape"))
+            arrays["surf_face_ids"] = arrays["surf_face_ids"].astype(np.int64)
+            for k in _FLOAT16:
+                if k in arrays:
+                    arrays[k] = arrays[k].astype(np.float32)
+            arrays.setdefault("occ_winding", None)
+            scalars["keep"] = tuple(scalars.get("keep", ()))
+            nrm = arrays["surf_normals"]
+            arrays["surf_normals"] = nrm / np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
+        return cls(**arrays, **scalars)  # a version-1 entry loads with occ_grid None
+
+
+_FLOAT16 = ("surf_colors", "surf_normals", "occ_winding", "qa_slice")  # stored as float16
 
 
 def _near_base_points(
@@ -299,7 +369,10 @@ def run(
     near = _near_base_points(cfg, V, F, areas, in_face_v, rng, scan.scan_id)
     near = near + cfg.near_sigma * rng.standard_normal(near.shape)
     uniform = rng.uniform(-cfg.uniform_bound, cfg.uniform_bound, size=(cfg.n_uniform, 3))
+    # snapped to the storage grid before labelling: stored points and labels agree exactly
     occ = np.concatenate([near, uniform]).astype(np.float32)
+    grid = box_grid(occ)
+    occ = from_grid(to_grid(occ, grid), grid)
     inside, w, sign = inside_labels(V, F, occ.astype(np.float64), threshold=cfg.inside_threshold)
 
     # 3. surface points: face normals (outward) and texture colour at the point's UV
@@ -360,6 +433,8 @@ def run(
         T_flame_to_train=T_f2t,
         root_joint=J0,
         qa_slice=qa_slice.astype(np.float32),
+        occ_grid=grid,
+        keep=tuple(cfg.keep),
         n_near_face=cfg.n_near_face,
         n_near_rest=cfg.n_near_rest,
         face_region=cfg.face_region,
@@ -379,4 +454,5 @@ SPEC = StageSpec(
     needs_flame=True,
     output_cls=Output,
     run=run,
+    scan="full",
 )

@@ -9,6 +9,11 @@ Only (face id, barycentrics, distance) are stored; skinning weights (5), pose co
 (36 x 3) and expression bases (50 x 3) are gathered from the FLAME model at load time with
 :func:`gather` (dense they would be 200k x 263 floats, about 200 MB a scan).
 
+Storage (issue 16, deflated ``artifact.npz``): face ids as uint16 (FLAME has fewer than 65,536
+faces; int32 otherwise), exact; barycentrics on a 1/65535 grid (the first two weights, the
+third the remainder: >= 0, sum 1, error <= 7.7e-6 on the first two, <= 2.6e-5 on the third);
+distances as float16 (relative error <= 2^-11); see :data:`headprep.tolerances.STORE`.
+
 Error codes: E671 no FLAME model / fit and model disagree; E672 targets do not match the
 FLAME model given to :func:`gather`.
 """
@@ -23,7 +28,14 @@ from typing import ClassVar, Literal
 
 import numpy as np
 
-from headprep.artifacts import load_npz, read_json, save_npz, write_json
+from headprep.artifacts import (
+    dequantize_unit_bary,
+    load_npz,
+    quantize_unit_bary,
+    read_json,
+    save_npz,
+    write_json,
+)
 from headprep.errors import ContractError, StageError
 from headprep.geometry.closest import ClosestPointQuery
 from headprep.geometry.frames import TRAIN_SCALE, apply
@@ -32,7 +44,7 @@ from headprep.stages.base import StageConfig, StageSpec
 from headprep.stages.fit_check import fitted_vertices
 
 LOG = logging.getLogger("headprep")
-STAGE_VERSION = 1
+STAGE_VERSION = 2  # 2: compact storage
 BARY_SUM_TOL = 1e-5  # stored float32 barycentrics sum to 1 within this
 GATHER_CHUNK = 8192  # rows per block in gather()
 
@@ -60,7 +72,7 @@ class PointTargets:
 class Output:
     """Skinning targets of one scan (rows follow the sample stage's point order)."""
 
-    VERSION: ClassVar[int] = 1
+    VERSION: ClassVar[int] = 2
 
     occ_face_ids: np.ndarray  # (N,) int32 FLAME face nearest to sample.occ_points[i]
     occ_bary: np.ndarray  # (N, 3) float32 barycentrics of the nearest point (sum 1, >= 0)
@@ -114,13 +126,20 @@ class Output:
         return PointTargets(self.surf_face_ids, self.surf_bary, self.surf_dist)
 
     def save(self, dir: Path) -> None:
-        """Write ``artifact.npz`` (arrays) and ``output.json`` (scalars)."""
+        """Write ``artifact.npz`` (arrays, compact: module docstring) and ``output.json``."""
         dir = Path(dir)
         arrays, scalars = {}, {"VERSION": self.VERSION}
         for f in fields(self):
             value = getattr(self, f.name)
-            (arrays if isinstance(value, np.ndarray) else scalars)[f.name] = value
-        save_npz(dir / "artifact.npz", arrays)
+            if not isinstance(value, np.ndarray):
+                scalars[f.name] = value
+        ids = np.uint16 if self.n_flame_faces <= 65536 else np.int32
+        for prefix in ("occ", "surf"):
+            t = self.occupancy if prefix == "occ" else self.surface
+            arrays[f"{prefix}_face_ids"] = t.face_ids.astype(ids)
+            arrays[f"{prefix}_bary_q"] = quantize_unit_bary(t.bary)
+            arrays[f"{prefix}_dist"] = t.dist.astype(np.float16)
+        save_npz(dir / "artifact.npz", arrays, compress=True)
         write_json(dir / "output.json", scalars)
 
     @classmethod
@@ -128,12 +147,18 @@ class Output:
         dir = Path(dir)
         scalars = read_json(dir / "output.json")
         version = scalars.pop("VERSION", None)
-        if version != cls.VERSION:
+        if version not in (1, cls.VERSION):
             raise ContractError(
                 f"[E301] skin-targets Output in {dir}: version {version}, expected {cls.VERSION}",
                 "re-run 'headprep skin-targets --force'",
             )
-        return cls(**load_npz(dir / "artifact.npz"), **scalars)
+        arrays = dict(load_npz(dir / "artifact.npz"))
+        if version == cls.VERSION:
+            for prefix in ("occ", "surf"):
+                arrays[f"{prefix}_face_ids"] = arrays[f"{prefix}_face_ids"].astype(np.int32)
+                arrays[f"{prefix}_bary"] = dequantize_unit_bary(arrays.pop(f"{prefix}_bary_q"))
+                arrays[f"{prefix}_dist"] = arrays[f"{prefix}_dist"].astype(np.float32)
+        return cls(**arrays, **scalars)
 
 
 def gather(
@@ -258,4 +283,5 @@ SPEC = StageSpec(
     needs_flame=True,
     output_cls=Output,
     run=run,
+    scan="full",
 )

@@ -57,6 +57,7 @@ def use_fake_stages() -> None:
     specs = fake_specs()
     runner.get_spec = specs.get
     stages.get_spec = specs.get
+    stages.STAGE_ORDER = tuple(specs)  # no clean stage among the fakes (run --until, status)
 
 
 def _under(path, root: str) -> bool:

@@ -423,7 +423,7 @@ def _copy(cache: Path, tmp_path: Path) -> Path:
     return dst
 
 
-STAGES = ("render", "landmarks", "fit-flame", "sample", "skin-targets")
+STAGES = ("clean", "render", "landmarks", "fit-flame", "sample", "skin-targets")
 
 
 def _cases(clean: dict[str, bytes], n_per_stage: int = 2, seed: int = 15):
@@ -457,7 +457,7 @@ def test_cases_are_seeded_and_cover_every_stage():
     clean = {f"{s}/x/k/{n}": b"0123456789" for s in STAGES for n in ("a", "b", "meta.json")}
     assert _cases(clean) == _cases(clean)
     assert {c[0].split("/")[0] for c in _cases(clean)} == set(STAGES)
-    assert len(_cases(clean)) == 10
+    assert len(_cases(clean)) == 2 * len(STAGES)
 
 
 @pytest.mark.slow

@@ -4,7 +4,7 @@ from typer.testing import CliRunner
 from headprep.cli import app
 
 RUNNER = CliRunner()
-STAGE_COMMANDS = ["render", "landmarks", "fit-flame", "sample", "skin-targets"]
+STAGE_COMMANDS = ["clean", "render", "landmarks", "fit-flame", "sample", "skin-targets"]
 ALL_COMMANDS = STAGE_COMMANDS + [
     "train",
     "run",

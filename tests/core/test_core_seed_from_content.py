@@ -55,7 +55,7 @@ def test_same_mesh_under_two_ids_gets_identical_samples_and_fit(tmp_path):
     cmd += ["--config", "pipelines/demo.toml", "--until", "sample"]
     proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
-    for stage in ("render", "landmarks", "fit-flame", "sample"):
+    for stage in ("clean", "render", "landmarks", "fit-flame", "sample"):
         a, b = _entry(cache, stage, "demo000"), _entry(cache, stage, "twin_demo000")
         assert a.name == b.name  # the same key: the id is not an input of any stage
         for f in sorted(a.iterdir()):

@@ -117,11 +117,12 @@ def test_missing_dlib_model_is_e619(data, tmp_path, monkeypatch):
 def test_not_enough_space_is_e204_and_cached_scans_need_none(data, tmp_path, monkeypatch):
     cache = tmp_path / "cache"
     cache.mkdir()
-    monkeypatch.setattr(pf.shutil, "disk_usage", lambda p: _Usage(50e6))
+    monkeypatch.setattr(pf.shutil, "disk_usage", lambda p: _Usage(2e6))
     with pytest.raises(HeadprepError) as e:
         _check(data, cache)
     assert _code(e) == "E204"
-    assert "GB needed" in e.value.message and "render 0.12 GB (2 scans)" in e.value.message
+    render_mb = 2 * pf.BYTES_PER_SCAN["render"] / 1e6
+    assert "MB needed" in e.value.message and f"render {render_mb:.1f} MB (2 scans)" in e.value.message
     assert "--shard" in e.value.hint
     for stage in ("render", "landmarks"):  # both scans have folders: taken as cached
         for sid in ("s0", "s1"):

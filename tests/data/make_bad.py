@@ -47,29 +47,29 @@ def make_corpus(out: Path, big: bool = False) -> dict:
         expected[sid] = exp
 
     (data / "empty.obj").write_bytes(b"")
-    add("empty", "empty.obj", "m", {"stage": "render", "code": "E102"})
+    add("empty", "empty.obj", "m", {"stage": "clean", "code": "E102"})
 
     text = _head_like(2).export(file_type="obj")
     (data / "truncated.obj").write_text(text[: len(text) // 2].rsplit("\n", 1)[0] + "\nf 1 2")
-    add("truncated", "truncated.obj", "m", {"stage": "render", "code": "E103"})
+    add("truncated", "truncated.obj", "m", {"stage": "clean", "code": "E103"})
 
     (data / "garbage.obj").write_bytes(
         np.random.default_rng(7).integers(0, 256, 65536, dtype=np.uint8).tobytes()
     )
-    add("garbage", "garbage.obj", "m", {"stage": "render", "code": "E103"})
+    add("garbage", "garbage.obj", "m", {"stage": "clean", "code": "E103"})
 
     m = _head_like(2)
     v = m.vertices.copy()
     v[5] = [np.nan, 0, 0]
     v[9] = [np.inf, 0, 0]
     trimesh.Trimesh(v, m.faces, process=False).export(data / "nan_inf.ply")
-    add("nan_inf", "nan_inf.ply", "m", {"stage": "render", "code": "E104"})
+    add("nan_inf", "nan_inf.ply", "m", {"stage": "clean", "code": "E104"})
 
     (data / "past_end.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\nf 1 2 17\n")
-    add("past_end", "past_end.obj", "m", {"stage": "render", "code": "E105"})
+    add("past_end", "past_end.obj", "m", {"stage": "clean", "code": "E105"})
 
     (data / "zero_area.obj").write_text("v 0 0 0\nv 1 0 0\nv 2 0 0\nv 3 0 0\nf 1 2 3\nf 2 3 4\n")
-    add("zero_area", "zero_area.obj", "m", {"stage": "render", "code": "E106"})
+    add("zero_area", "zero_area.obj", "m", {"stage": "clean", "code": "E106"})
 
     (data / "single_triangle.obj").write_text("v 0 0 0\nv 0.1 0 0\nv 0 0.1 0\nf 1 2 3\n")
     add("single_triangle", "single_triangle.obj", "m", {"stage": "landmarks", "code": "E611"})
@@ -77,9 +77,10 @@ def make_corpus(out: Path, big: bool = False) -> dict:
     big_head = _head_like(3)
     big_head.vertices *= 1e6  # metres written as if they were micrometres: 1e6 too large
     big_head.export(data / "too_large.ply")
-    # Framing covers the top 0.3 m of a head in the stated unit: a head 1e6 too large shows
-    # only its crown cap, and render says so (E611 would follow at landmarks otherwise).
-    add("too_large", "too_large.ply", "m", {"stage": "render", "code": "E614"})
+    # Framing comes from the geometry, not the stated unit (issue 12): a head 1e6 too large
+    # renders whole; this faceless head-like blob then has no face (a real face would be
+    # found and its unit flagged unit_disagrees, tests/fit/test_units_auto.py).
+    add("too_large", "too_large.ply", "m", {"stage": "landmarks", "code": "E611"})
 
     (data / "not_image.png").write_bytes(b"definitely not a PNG")
     _textured_obj(data, "bad_texture", "newmtl skin\nmap_Kd not_image.png\n")

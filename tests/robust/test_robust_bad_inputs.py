@@ -44,7 +44,7 @@ def test_bad_corpus_coded_errors_batch_goes_on_cache_clean(corpus, tmp_path):
     assert res.returncode == 1, res.stdout + res.stderr  # failures -> exit 1 even with --keep-going
     summary = json.loads(sorted((cache / "runs").glob("*.json"))[-1].read_text())
     by_stage = {s["stage"]: s for s in summary["stages"]}
-    assert list(by_stage) == ["render", "landmarks"]  # the batch went on to the next stage
+    assert list(by_stage) == ["clean", "render", "landmarks"]  # the batch went on to the next stage
     for sid, exp in expected.items():
         stage = by_stage[exp["stage"]]
         fails = {f["scan_id"]: f for f in stage["failed"]}
@@ -62,8 +62,11 @@ def test_bad_corpus_coded_errors_batch_goes_on_cache_clean(corpus, tmp_path):
             assert sid not in fails
             warnings = stage["warnings"].get(sid, [])
             assert any(exp["ok"] in w for w in warnings), (sid, warnings)
-    # the scans that failed in render are blocked (not retried) in landmarks
+    # the scans that failed in clean (their file cannot be loaded) or render are blocked (not
+    # retried) in the later stages
+    clean_failed = {f["scan_id"] for f in by_stage["clean"]["failed"]}
     render_failed = {f["scan_id"] for f in by_stage["render"]["failed"]}
+    assert clean_failed <= set(by_stage["render"]["blocked"]) & set(by_stage["landmarks"]["blocked"])
     assert render_failed <= set(by_stage["landmarks"]["blocked"])
     # the secret file outside the root was never hashed into any key nor copied
     for p in cache.rglob("*"):

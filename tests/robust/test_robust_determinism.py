@@ -37,7 +37,7 @@ def test_every_executor_writes_the_same_bytes_with_default_threads(demo2, tmp_pa
         files[name] = cache_files(cache)
     ref = files["workers 1"]
     stages = {k.split("/")[0] for k in ref}
-    assert stages == {"render", "landmarks", "fit-flame", "sample", "skin-targets"}
+    assert stages == {"clean", "render", "landmarks", "fit-flame", "sample", "skin-targets"}
     for name, got in files.items():
         differ = sorted(k for k in ref.keys() | got.keys() if ref.get(k) != got.get(k))
         assert differ == [], (name, differ)

@@ -15,7 +15,7 @@ pytestmark = pytest.mark.slow
 
 def test_reference_run_is_complete_and_rerun_is_all_cached(demo2, reference_cache):
     files = cache_files(reference_cache)
-    for stage in ("render", "landmarks", "fit-flame", "sample", "skin-targets"):
+    for stage in ("clean", "render", "landmarks", "fit-flame", "sample", "skin-targets"):
         for sid in ("demo000", "demo001"):
             assert any(k.startswith(f"{stage}/{sid}/") and k.endswith("meta.json") for k in files), (
                 stage,
@@ -94,11 +94,14 @@ def test_ray_executor_same_cache_and_summary(demo2, reference_cache, tmp_path):
     res = run_cli(*args, "--executor", "ray", "--workers", "2")
     assert res.returncode == 0, res.stdout + res.stderr
     ref = {
-        k: v for k, v in cache_files(reference_cache).items() if k.split("/")[0] in ("render", "landmarks")
+        k: v
+        for k, v in cache_files(reference_cache).items()
+        if k.split("/")[0] in ("clean", "render", "landmarks")
     }
     assert cache_files(cache) == ref
     summary = json.loads(sorted((cache / "runs").glob("*.json"))[-1].read_text())
     assert [(s["stage"], s["computed"], s["cached"], s["failed"]) for s in summary["stages"]] == [
+        ("clean", 2, 0, []),
         ("render", 2, 0, []),
         ("landmarks", 2, 0, []),
     ]

@@ -1,5 +1,6 @@
 """The sample stage: protocol, region rules, determinism, save/load, errors."""
 
+import dataclasses
 from dataclasses import fields
 
 import numpy as np
@@ -9,6 +10,7 @@ from sample_toys import make_case
 from headprep.errors import StageError
 from headprep.geometry.frames import apply, flame_to_train
 from headprep.stages import sample as sample_stage
+from headprep.tolerances import STORE, TOL
 
 
 def _run(cfg, case, flame, seed=0):
@@ -17,10 +19,20 @@ def _run(cfg, case, flame, seed=0):
     )
 
 
+# stored as float16: loaded within headprep.tolerances.STORE (module docstring, "Storage")
+LOSSY = {"surf_colors": STORE.color_abs, "surf_normals": STORE.normal_abs, "occ_winding": STORE.winding_abs}
+
+
 def _assert_equal_outputs(a, b):
     for f in fields(a):
         x, y = getattr(a, f.name), getattr(b, f.name)
-        if isinstance(x, np.ndarray):
+        if f.name == "occ_winding" and "occ_winding" not in a.keep:  # not stored
+            assert y is None
+        elif f.name in LOSSY:
+            assert x.dtype == y.dtype and np.abs(x.astype(np.float64) - y).max() <= LOSSY[f.name], f.name
+        elif f.name == "qa_slice":  # QA only: float16
+            np.testing.assert_allclose(y, x, rtol=2.0**-11, atol=1e-7)
+        elif isinstance(x, np.ndarray):
             assert x.dtype == y.dtype and np.array_equal(x, y), f.name
         else:
             assert x == y, f.name
@@ -86,17 +98,31 @@ def test_sample_same_seed_same_bytes_different_seed_different_points(case, toy_f
     for name, out in (("a", a), ("b", b), ("c", c)):
         (tmp_path / name).mkdir()
         out.save(tmp_path / name)
-    for f in ("artifact.npz", "output.json", "qa_sample.png"):
+    for f in ("artifact.npz", "output.json", "qa_sample.png", "view_rgb.webp", "view_normal.webp"):
         assert (tmp_path / "a" / f).read_bytes() == (tmp_path / "b" / f).read_bytes()
     assert (tmp_path / "a" / "artifact.npz").read_bytes() != (tmp_path / "c" / "artifact.npz").read_bytes()
     assert not np.array_equal(a.occ_points, c.occ_points) and not np.array_equal(a.surf_points, c.surf_points)
 
 
-def test_sample_save_load_round_trip(small_sample, tmp_path):
+@pytest.mark.parametrize("keep", [(), ("occ_winding",)])
+def test_sample_save_load_round_trip(small_sample, tmp_path, keep):
+    small_sample = dataclasses.replace(small_sample, keep=keep)
     small_sample.save(tmp_path)
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["artifact.npz", "output.json", "qa_sample.png"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "artifact.npz",
+        "output.json",
+        "qa_sample.png",
+        "view_normal.webp",
+        "view_rgb.webp",
+    ]
     loaded = sample_stage.Output.load(tmp_path)
     _assert_equal_outputs(small_sample, loaded)
+    n = loaded.surf_normals.astype(np.float64)
+    assert np.abs(np.linalg.norm(n, axis=1) - 1.0).max() < TOL.f32  # renormalised on load
+    # the occupancy points lie on their storage grid (labels were computed on them)
+    lo, step = small_sample.occ_grid
+    q = (small_sample.occ_points.astype(np.float64) - lo) / step
+    assert np.abs(q - np.rint(q)).max() < 1e-2 and q.min() > -0.5 and q.max() < 65535.5
     from PIL import Image
 
     with Image.open(tmp_path / "qa_sample.png") as im:

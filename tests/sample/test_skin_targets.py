@@ -9,6 +9,7 @@ from headprep.errors import StageError
 from headprep.geometry.closest import closest_points, triangle_barycentrics
 from headprep.geometry.frames import apply
 from headprep.stages import skin_targets as skin
+from headprep.tolerances import STORE
 
 GATHER_TOL = 1e-6
 
@@ -153,7 +154,16 @@ def test_skin_stage_round_trip_and_determinism(targets, case, small_sample, toy_
     loaded = skin.Output.load(tmp_path / "a")
     for f in fields(targets):
         x, y = getattr(targets, f.name), getattr(loaded, f.name)
-        assert (np.array_equal(x, y) and x.dtype == y.dtype) if isinstance(x, np.ndarray) else x == y
+        if f.name.endswith("_bary"):  # on a 1/65535 grid (module docstring, "Storage")
+            assert x.dtype == y.dtype and np.abs(x.astype(np.float64) - y).max() <= STORE.bary_abs
+            assert y.min() >= 0 and np.abs(y.astype(np.float64).sum(1) - 1).max() < 1e-6
+        elif f.name.endswith("_dist"):  # float16
+            assert x.dtype == y.dtype
+            np.testing.assert_allclose(y, x, rtol=STORE.dist_rel, atol=STORE.dist_abs)
+        elif isinstance(x, np.ndarray):
+            assert np.array_equal(x, y) and x.dtype == y.dtype, f.name
+        else:
+            assert x == y, f.name
     again = skin.run(
         skin.Config(),
         {"sample": small_sample, "fit-flame": case.fit},
