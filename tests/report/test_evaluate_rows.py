@@ -73,6 +73,7 @@ def test_model_row_from_reconstruction_files(tmp_path, flame):
     recon = tmp_path / "recon"
     (recon / "s0").mkdir(parents=True)
     pts, cols = gt_points(flame, specs[0])
+    cols = cols.astype(np.float16)  # the truth's colours as the sample stage stores them (float16)
     save_npz(
         recon / "s0" / "recon.npz", {"points": pts.astype(np.float32), "colors": cols.astype(np.float32)}
     )
