@@ -75,10 +75,6 @@ class Scan:
     unit_choice: object = None  # headprep.units.UnitChoice once the unit was found
 
     @property
-    def unit_known(self) -> bool:
-        return self.m_per_unit is not None or self.unit in UNIT_TO_M
-
-    @property
     def unit_to_m(self) -> float:
         """Metres per scan unit (the found unit where it was found, else the declared one)."""
         if self.m_per_unit is not None:

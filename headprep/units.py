@@ -37,8 +37,7 @@ import numpy as np
 UNIT_TO_M = {"m": 1.0, "dm": 0.1, "cm": 0.01, "mm": 0.001, "in": 0.0254}
 DECLARABLE = (*UNIT_TO_M, "auto")
 ESTIMATED = "est"  # unit name of a scan whose metres-per-unit is the estimate itself
-IOD_PRIOR_M = 0.088  # outer inter-ocular distance of an adult face (m)
-IOD_PRIOR_SD_M = 0.005
+IOD_PRIOR_M = 0.088  # outer inter-ocular distance of an adult face (m); SD 5 mm (module docstring)
 UNIT_TOL = 0.30  # relative disagreement still accepted as the same unit
 
 
