@@ -29,7 +29,7 @@ import trimesh  # noqa: E402
 
 from headprep.artifacts import load_npz  # noqa: E402
 from headprep.flame.standin import make_standin  # noqa: E402
-from headprep.scan import Scan, load_scan  # noqa: E402
+from headprep.scan.load import Scan, load_scan  # noqa: E402
 from headprep.stages import fit_flame as ff  # noqa: E402
 
 
@@ -51,7 +51,7 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=None, help="demo folder (default: a temporary one)")
     args = ap.parse_args()
     torch.set_num_threads(1)
-    from headprep.demo import build_demo
+    from headprep.demo.build import build_demo
 
     out = args.out or Path(tempfile.mkdtemp(prefix="bench_fit_"))
     build_demo(out, n_scans=1, seed=0)  # always rebuilt: the truth must match the current stand-in

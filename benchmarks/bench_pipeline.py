@@ -55,7 +55,7 @@ MiB = 1024 * 1024
 
 def child_env() -> dict[str, str]:
     """This environment with every thread pool at 1 thread (the variables the pool workers pin)."""
-    from headprep.executors import THREAD_VARS  # here: the floor worker times its own imports
+    from headprep.pipeline.executors import THREAD_VARS  # here: the floor worker times its own imports
 
     return {**os.environ, **dict.fromkeys(THREAD_VARS, "1")}
 
@@ -77,7 +77,7 @@ def ensure_demo(work: Path, n: int, seed: int) -> Path:
         return root
     t0 = time.perf_counter()
     code = (
-        "from pathlib import Path; from headprep.demo import build_demo; "
+        "from pathlib import Path; from headprep.demo.build import build_demo; "
         f"build_demo(Path({str(root)!r}), {n}, {seed})"
     )
     subprocess.run([str(PY), "-c", code], check=True, env=child_env())

@@ -1,6 +1,6 @@
 """Seconds per scan of the ``render`` and ``landmarks`` stages, per backend, on one CPU core.
 
-Scans: the synthetic astronaut head (:mod:`headprep.synthetic_head`: textured lat-long
+Scans: the synthetic astronaut head (:mod:`headprep.demo.synthetic_head`: textured lat-long
 ellipsoid with a nose, millimetres, +y up, +z forward) at ~100k and ~1M faces, plus the real
 menpo3d ``james`` scan (12k faces) when it is cached in ``.testdata/menpo3d`` (the render
 tests download it). Default configs (7 views of 512 px, dlib upsample 1). Each figure is
@@ -28,10 +28,10 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from headprep import render_backends as rb  # noqa: E402
-from headprep.scan import load_scan  # noqa: E402
+from headprep.demo.synthetic_head import astronaut_head  # noqa: E402
+from headprep.imaging import backends as rb  # noqa: E402
+from headprep.scan.load import load_scan  # noqa: E402
 from headprep.stages import landmarks, render  # noqa: E402
-from headprep.synthetic_head import astronaut_head  # noqa: E402
 
 JAMES = Path(__file__).resolve().parents[1] / ".testdata" / "menpo3d" / "james.obj"
 

@@ -2,7 +2,7 @@
 
 Synthetic scans: a textured lat-long ellipsoid head (open at the neck, like a raw scan)
 with ~100k and ~1M faces, millimetres, fitted by FLAME-format models of 5,120 and 20,480
-faces (the test suite's toy, ``tests/sample/sample_toys.py``) and by the seeded stand-in
+faces (the test suite's toy, ``tests/stages/sample_toys.py``) and by the seeded stand-in
 (10,368 faces; real FLAME: 9,976).
 Default GANHead counts: 200k occupancy + 100k surface points + 9 views of 256 px; the
 skin-targets stage queries all 300k points.
@@ -26,9 +26,9 @@ import numpy as np  # noqa: E402
 
 from headprep.geometry.frames import apply, flame_to_train  # noqa: E402
 from headprep.geometry.mesh_sampling import vertex_normals  # noqa: E402
-from headprep.geometry.ortho_render import render_yaw_views  # noqa: E402
 from headprep.geometry.winding import inside_labels  # noqa: E402
-from headprep.scan import Scan  # noqa: E402
+from headprep.imaging.ortho import render_yaw_views  # noqa: E402
+from headprep.scan.load import Scan  # noqa: E402
 from headprep.stages import sample as sample_stage  # noqa: E402
 from headprep.stages import skin_targets as skin_stage  # noqa: E402
 

@@ -223,11 +223,13 @@ def install(probe: Probe) -> None:
     import trimesh
 
     from headprep import cache as cache_mod
-    from headprep import face2d, qa_images, runner
-    from headprep import render_backends as rb
     from headprep.fit import pipeline as fit_pipeline
     from headprep.fit import qa as fit_qa
     from headprep.geometry import raycast
+    from headprep.imaging import backends as rb
+    from headprep.imaging import face2d
+    from headprep.imaging import qa as qa_images
+    from headprep.pipeline import runner
     from headprep.stages import fit_flame, landmarks, render, sample, skin_targets
 
     P = probe.wrap
@@ -340,10 +342,10 @@ def startup_costs(config_path: Path):
     res = {}
 
     def imports():
-        import headprep.config  # noqa: F401  (imports every stage's Config: pydantic, torch, ...)
-        import headprep.executors  # noqa: F401
         import headprep.fit.pipeline  # noqa: F401
-        import headprep.runner  # noqa: F401
+        import headprep.pipeline.config  # noqa: F401  (imports every stage's Config: pydantic, torch, ...)
+        import headprep.pipeline.executors  # noqa: F401
+        import headprep.pipeline.runner  # noqa: F401
         from headprep.stages import STAGE_ORDER, get_spec
 
         for s in STAGE_ORDER:
@@ -351,9 +353,10 @@ def startup_costs(config_path: Path):
 
     _, w, c = _t(imports)
     res["imports (config, runner, 5 stage modules: torch, igl, dlib, trimesh, ...)"] = (w, c)
-    from headprep import face2d, runner
-    from headprep import render_backends as rb
-    from headprep.config import load_config
+    from headprep.imaging import backends as rb
+    from headprep.imaging import face2d
+    from headprep.pipeline import runner
+    from headprep.pipeline.config import load_config
 
     cfg = load_config(config_path)
     flame_json = cfg.flame.model_dump_json()
@@ -368,7 +371,7 @@ def startup_costs(config_path: Path):
 
 
 def _subset_rows(manifest, n: int):
-    from headprep.runner import select_rows
+    from headprep.pipeline.runner import select_rows
 
     rows = select_rows(manifest)
     if len(rows) < n:
@@ -381,9 +384,9 @@ def floor_measure(manifest_path: Path, config_path: Path, cache_root: Path, n_sc
     probe installed. Returns JSON-able figures (totals over the timed scans)."""
     t_proc = time.perf_counter()
     startup, cfg = startup_costs(config_path)
-    from headprep.executors import InProcess
-    from headprep.manifest import read_manifest
-    from headprep.runner import run_pipeline
+    from headprep.pipeline.executors import InProcess
+    from headprep.pipeline.runner import run_pipeline
+    from headprep.scan.manifest import read_manifest
     from headprep.stages import STAGE_ORDER
 
     probe = Probe()

@@ -38,7 +38,7 @@ where it lies) is moved aside to ``<cache>/<stage>/<scan_id>/.corrupt-<key16>-<r
 corrupt cache entry: moved to <path>, recomputing``; the lookup is then a miss, so the stage
 recomputes and the run goes on. Entries written before checksums existed (no ``files`` map)
 cannot be verified: they count as corrupt, are moved aside and recomputed once.
-``headprep cache verify`` / ``headprep cache prune`` (:mod:`headprep.cache_tools`) check a
+``headprep cache verify`` / ``headprep cache prune`` (:mod:`headprep.pipeline.cache_tools`) check a
 whole cache and clean it.
 """
 

@@ -43,7 +43,7 @@ DEFAULT_CACHE = Path("headprep-cache")
 def _fail(exc: HeadprepError, code: int | None = None):
     """Print the coded error and exit: 2 for usage and config errors (E4xx, E901, E902),
     else 1 (unless ``code`` says otherwise)."""
-    from headprep.console import ERR_CONSOLE
+    from headprep.pipeline.console import ERR_CONSOLE
 
     ERR_CONSOLE.print(f"[red]{exc}[/red]", markup=True, highlight=False)
     if code is None:
@@ -59,7 +59,7 @@ def _setup_logging(verbose: bool) -> None:
 
 def _model_flame_note(lm) -> None:
     """The stand-in notice for a checkpoint trained with the stand-in FLAME."""
-    from headprep.console import flame_note
+    from headprep.pipeline.console import flame_note
 
     flame_note(lm.config.flame, getattr(lm.flame, "name", None))
 
@@ -78,14 +78,14 @@ def _parse_shard(text: str | None) -> tuple[int, int] | None:
 
 def _stages(opts: dict, stages: list[str]) -> None:
     """Shared body of every stage command and of ``run``."""
-    from headprep.config import load_config
-    from headprep.console import CONSOLE, flame_note, note, stage_progress
-    from headprep.executors import check_executor_args, make_executor
-    from headprep.manifest import read_manifest
-    from headprep.pathcheck import check_cache
-    from headprep.preflight import preflight
-    from headprep.report_text import print_summary
-    from headprep.runner import run_pipeline, select_rows
+    from headprep.pipeline.config import load_config
+    from headprep.pipeline.console import CONSOLE, flame_note, note, stage_progress
+    from headprep.pipeline.executors import check_executor_args, make_executor
+    from headprep.pipeline.preflight import preflight
+    from headprep.pipeline.runner import run_pipeline, select_rows
+    from headprep.report.text import print_summary
+    from headprep.scan.manifest import read_manifest
+    from headprep.scan.pathcheck import check_cache
     from headprep.stages import get_spec, with_implicit
 
     _setup_logging(opts["verbose"])
@@ -192,11 +192,11 @@ def status_cli(config: ConfigOpt = None, manifest: ManifestOpt = Path("manifest.
 
     Exit 0 (also with failures) unless --check: then 1 when any (stage, scan) is failed,
     error (its key cannot be computed, e.g. a missing file) or stale."""
-    from headprep.config import load_config
-    from headprep.console import CONSOLE
-    from headprep.manifest import read_manifest
-    from headprep.report_text import print_status, status_counts
-    from headprep.runner import scan_status, select_rows
+    from headprep.pipeline.config import load_config
+    from headprep.pipeline.console import CONSOLE
+    from headprep.pipeline.runner import scan_status, select_rows
+    from headprep.report.text import print_status, status_counts
+    from headprep.scan.manifest import read_manifest
     from headprep.stages import built_stages
     flagged: dict[str, list[str]] = {}
     try:
@@ -227,7 +227,7 @@ def train_cli(config: ConfigOpt = None,
     Multi-GPU: torchrun --nproc_per_node=N -m headprep.train --config ... (same code path).
     Stage 2 (precompute + normal / texture nets): --set train.stage=2 --resume <stage-1 checkpoint>.
     """
-    from headprep.console import CONSOLE
+    from headprep.pipeline.console import CONSOLE
     from headprep.train.data_sources import run_from_config
     from headprep.train.run_config import load_train_config
     _setup_logging(verbose)
@@ -238,7 +238,7 @@ def train_cli(config: ConfigOpt = None,
         overrides.append(f"data.cache_dir={cache}")
     try:
         tcfg = load_train_config(config, overrides)
-        from headprep.console import flame_note
+        from headprep.pipeline.console import flame_note
         flame_note(tcfg.flame)
         res = run_from_config(tcfg, resume=resume)
     except HeadprepError as exc:
@@ -265,10 +265,10 @@ def generate_cli(checkpoint: CkptOpt, out: Annotated[Path, typer.Option("--out",
                  resolution: ResOpt = 256, views: Annotated[int, typer.Option("--views", help="turntable images per avatar")] = 8,
                  size: SizeOpt = 256, device: DeviceOpt = "auto", verbose: VerboseOpt = False) -> None:
     """Sample new heads (or interpolate two training scans): canonical mesh PLY (colours, normals) + turntable PNGs."""
-    from headprep.console import CONSOLE
     from headprep.infer.avatars import load_model
     from headprep.infer.generate import GenerateSettings, generate
-    from headprep.pathcheck import check_out
+    from headprep.pipeline.console import CONSOLE
+    from headprep.scan.pathcheck import check_out
     from headprep.train.stage2_config import MeshConfig
     _setup_logging(verbose)
     try:
@@ -296,15 +296,15 @@ def animate_cli(checkpoint: CkptOpt, out: Annotated[Path, typer.Option("--out", 
                 sequence: Annotated[list[Path] | None, typer.Option("--sequence", help="npz / json / fit-flame cache folder (repeatable)")] = None,
                 resolution: ResOpt = 256, size: SizeOpt = 256, device: DeviceOpt = "auto", verbose: VerboseOpt = False) -> None:
     """Deform an avatar to FLAME pose / expression parameters: one PLY + PNG per frame."""
-    from headprep.console import CONSOLE
     from headprep.infer.animate import animate, cli_frame, load_sequence
     from headprep.infer.avatars import Avatar, load_model, training_avatar
+    from headprep.pipeline.console import CONSOLE
     from headprep.train.stage2_config import MeshConfig
     _setup_logging(verbose)
     if (avatar is None) == (scan is None):
         _fail(HeadprepError("E902", "give exactly one of --avatar FILE and --scan ID", "e.g. --avatar generated/sample_000/avatar.npz"), 2)
     try:
-        from headprep.pathcheck import check_out
+        from headprep.scan.pathcheck import check_out
         check_out(out)
         lm = load_model(checkpoint, device=device)
         _model_flame_note(lm)
@@ -330,13 +330,13 @@ def fit_scan_cli(checkpoint: CkptOpt, scan: Annotated[list[str] | None, typer.Op
                  root: RootOpt = None,
                  resolution: ResOpt = 256, device: DeviceOpt = "auto", verbose: VerboseOpt = False) -> None:
     """Fit the model's shape / detail / colour codes to unseen scans (their cached sample + fit-flame outputs)."""
-    from headprep.console import CONSOLE
     from headprep.infer.avatars import load_model
     from headprep.infer.fit_scan import FitSettings, fit_scan, load_scan, scan_ids_of
+    from headprep.pipeline.console import CONSOLE
     from headprep.train.stage2_config import MeshConfig
     _setup_logging(verbose)
     try:
-        from headprep.pathcheck import check_out
+        from headprep.scan.pathcheck import check_out
         check_out(out)
         ids = scan_ids_of(scan or [], manifest, split, root)
         lm = load_model(checkpoint, device=device)
@@ -371,19 +371,19 @@ def evaluate_cli(config: ConfigOpt = None, manifest: ManifestOpt = Path("manifes
     The protocol switches (--frame, --chamfer, --color-unit, --face-rule, --face-crop) and
     their defaults are documented in headprep/infer/evaluate.py. --compare-fits compares the
     fits of 'headprep import ganhead-fits' with headprep's own (headprep/infer/compare_fits.py)."""
-    from headprep.config import load_config
-    from headprep.console import CONSOLE
     from headprep.infer.eval_tables import print_table, write_tables
     from headprep.infer.evaluate import EvalSettings, evaluate
-    from headprep.manifest import read_manifest
-    from headprep.runner import select_rows
+    from headprep.pipeline.config import load_config
+    from headprep.pipeline.console import CONSOLE
+    from headprep.pipeline.runner import select_rows
+    from headprep.scan.manifest import read_manifest
     try:
-        from headprep.pathcheck import check_out
+        from headprep.scan.pathcheck import check_out
         check_out(out or cache / "evaluation", option="--out" if out else "--cache (its evaluation/ folder)")
         cfg = load_config(config, set_ or [])
         m = read_manifest(manifest, root)
         rows = select_rows(m, splits=tuple(split) if split else ("train", "val", "test"))
-        from headprep.console import flame_note
+        from headprep.pipeline.console import flame_note
         flame_note(cfg.flame)
         if compare_fits:
             from headprep.infer.compare_fits import run_compare
@@ -408,20 +408,20 @@ def report_cli(config: ConfigOpt = None, manifest: ManifestOpt = Path("manifest.
                max_scans: Annotated[int, typer.Option("--max-scans", help="scan sections at most (problems first)")] = 200,
                latest: Annotated[bool, typer.Option("--latest", help="newest cached outputs of any key")] = False) -> None:
     """One HTML page for a run: failures, stage status, QA pictures, fit errors, training, evaluation."""
-    from headprep.config import load_config
-    from headprep.console import CONSOLE
-    from headprep.manifest import read_manifest
-    from headprep.report import build_report
-    from headprep.runner import select_rows
+    from headprep.pipeline.config import load_config
+    from headprep.pipeline.console import CONSOLE
+    from headprep.pipeline.runner import select_rows
+    from headprep.report.build import build_report
+    from headprep.scan.manifest import read_manifest
     try:
         if images not in ("embed", "copy"):
             raise HeadprepError("E902", f"--images {images!r}", "embed or copy")
-        from headprep.pathcheck import check_out
+        from headprep.scan.pathcheck import check_out
         check_out(out, "file")
         cfg = load_config(config, set_ or [])
         m = read_manifest(manifest, root)
         rows = select_rows(m)
-        from headprep.console import flame_note
+        from headprep.pipeline.console import flame_note
         flame_note(cfg.flame)
         res = build_report(cfg, m, cache, rows, out, runs_dir=runs, eval_json=eval_json, images=images,
                            latest=latest, max_scans=max_scans)
@@ -443,8 +443,8 @@ def demo_cli(out: Annotated[Path, typer.Option("--out", help="output folder")] =
              overwrite: Annotated[bool, typer.Option("--overwrite", help="write into a non-empty --out headprep's demo did not make")] = False) -> None:
     """Build the demo data (stand-in FLAME scans + truth), run every stage, train a tiny GANHead,
     generate, animate, fit the held-out scan, evaluate and write demo-out/report.html."""
-    from headprep.console import CONSOLE
-    from headprep.demo_run import run_demo
+    from headprep.demo.run import run_demo
+    from headprep.pipeline.console import CONSOLE
     try:
         code = run_demo(out, scans, seed, workers or 1, build_only, CONSOLE, model=not no_model,
                         train_steps=train_steps, overwrite=overwrite)
@@ -462,13 +462,13 @@ def manifest_glob_cli(root: Path,
                       forward: Annotated[str, typer.Option("--forward", help="scan forward axis")] = "",
                       no_hash: Annotated[bool, typer.Option("--no-hash", help="skip sha256")] = False) -> None:
     """One row per mesh file under ROOT matching PATTERN (default: every OBJ/PLY/GLB/glTF/OFF/STL below ROOT)."""
-    from headprep.console import CONSOLE
-    from headprep.manifest import glob_manifest, manifest_root_note, write_manifest
+    from headprep.pipeline.console import CONSOLE
+    from headprep.scan.manifest import glob_manifest, manifest_root_note, write_manifest
     try:
-        from headprep.units import DECLARABLE
+        from headprep.scan.units import DECLARABLE
         if unit not in DECLARABLE:
             raise HeadprepError("E902", f"--unit {unit!r}", f"one of {', '.join(DECLARABLE)}")
-        from headprep.pathcheck import check_out
+        from headprep.scan.pathcheck import check_out
         check_out(out, "file")
         m = glob_manifest(root, pattern, unit, not no_hash, up, forward)
         if not m.rows:
@@ -491,10 +491,10 @@ def manifest_faceverse_cli(root: Path,
                            out: Annotated[Path, typer.Option("--out", "-o")] = Path("faceverse.csv"),
                            hash_files: Annotated[bool, typer.Option("--hash", help="pin sha256")] = False) -> None:
     """FaceVerse folder (NNN_EE scans) -> manifest; subject 101 (hat) is split 'exclude'."""
-    from headprep.console import CONSOLE
-    from headprep.manifest import faceverse_manifest, manifest_root_note, write_manifest
+    from headprep.pipeline.console import CONSOLE
+    from headprep.scan.manifest import faceverse_manifest, manifest_root_note, write_manifest
     try:
-        from headprep.pathcheck import check_out
+        from headprep.scan.pathcheck import check_out
         check_out(out, "file")
         m = faceverse_manifest(root, hash_files)
         write_manifest(m.rows, out, root)
@@ -519,12 +519,12 @@ def export_ganhead_cli(config: ConfigOpt = None, manifest: ManifestOpt = Path("m
 
     Train only by default (faceverse.csv; --split val / test: faceverse_val.csv /
     faceverse_test.csv); flagged fits and stand-in fits are left out / refused unless asked for."""
-    from headprep.config import load_config
-    from headprep.console import CONSOLE, flame_note
-    from headprep.export_run import SPLIT_CSV, export_ganhead
-    from headprep.manifest import read_manifest
-    from headprep.report_text import left_out_lines
-    from headprep.runner import select_rows
+    from headprep.export.run import SPLIT_CSV, export_ganhead
+    from headprep.pipeline.config import load_config
+    from headprep.pipeline.console import CONSOLE, flame_note
+    from headprep.pipeline.runner import select_rows
+    from headprep.report.text import left_out_lines
+    from headprep.scan.manifest import read_manifest
     try:
         if bad := [s for s in split or () if s not in SPLIT_CSV]:
             raise HeadprepError("E902", f"--split {', '.join(bad)}: no such split", "train, val or test (repeatable)")
@@ -557,12 +557,12 @@ def import_ganhead_fits_cli(folder: Annotated[Path, typer.Argument(help="folder 
 
     Which mesh a pkl describes: fit_import.scan_frame (auto: the <id>.obj next to it when there
     is one, as 'headprep export ganhead' writes, else the manifest's scan). Use the imported fits
-    downstream with --set fit_import.source=imported --set fit_import.dir=DIR (headprep/import_fits.py)."""
-    from headprep.config import load_config
-    from headprep.console import CONSOLE, flame_note
-    from headprep.import_fits import import_ganhead_fits, print_import
-    from headprep.manifest import read_manifest
-    from headprep.runner import select_rows
+    downstream with --set fit_import.source=imported --set fit_import.dir=DIR (headprep/export/import_fits.py)."""
+    from headprep.export.import_fits import import_ganhead_fits, print_import
+    from headprep.pipeline.config import load_config
+    from headprep.pipeline.console import CONSOLE, flame_note
+    from headprep.pipeline.runner import select_rows
+    from headprep.scan.manifest import read_manifest
     try:
         cfg = load_config(config, set_ or [])
         m = read_manifest(manifest, root)
@@ -580,8 +580,8 @@ def config_show_cli(config: ConfigOpt = None, set_: SetOpt = None) -> None:
     """Print the resolved config with each key's help."""
     from rich.table import Table
 
-    from headprep.config import describe, load_config
-    from headprep.console import CONSOLE
+    from headprep.pipeline.config import describe, load_config
+    from headprep.pipeline.console import CONSOLE
     try:
         cfg = load_config(config, set_ or [])
     except HeadprepError as exc:
@@ -596,8 +596,8 @@ def config_show_cli(config: ConfigOpt = None, set_: SetOpt = None) -> None:
 def cache_verify_cli(cache: CacheOpt = DEFAULT_CACHE,
                      fix: Annotated[bool, typer.Option("--fix", help="move bad entries aside (.corrupt-*)")] = False) -> None:
     """Check every entry's files against the sizes and sha256 in its meta.json; exit 1 if any is bad."""
-    from headprep.cache_tools import run_verify
-    from headprep.console import CONSOLE
+    from headprep.pipeline.cache_tools import run_verify
+    from headprep.pipeline.console import CONSOLE
     try:
         code = run_verify(cache, fix, CONSOLE)
     except HeadprepError as exc:
@@ -610,8 +610,8 @@ def cache_du_cli(cache: CacheOpt = DEFAULT_CACHE,
                  manifest: Annotated[Path | None, typer.Option("--manifest", "-m", help="also: what this manifest's keys reference and would need")] = None,
                  config: ConfigOpt = None, set_: SetOpt = None, root: RootOpt = None) -> None:
     """The cache's footprint per stage (MB, MB per scan), and with --manifest what its scans would need."""
-    from headprep.cache_du import run_du
-    from headprep.console import CONSOLE
+    from headprep.pipeline.cache_du import run_du
+    from headprep.pipeline.console import CONSOLE
     try:
         code = run_du(cache, manifest, config, set_ or [], root, CONSOLE)
     except HeadprepError as exc:
@@ -625,8 +625,8 @@ def cache_prune_cli(manifest: Annotated[Path, typer.Option("--manifest", "-m", h
                     apply: Annotated[bool, typer.Option("--apply", help="remove them (default: dry run, list only)")] = False,
                     tmp_age: Annotated[float, typer.Option("--tmp-age", help="hours before .tmp-/.trash-/.corrupt- folders go")] = 24.0) -> None:
     """List (or --apply: remove) entries no key of the manifest + config references, and old leftover folders."""
-    from headprep.cache_tools import run_prune
-    from headprep.console import CONSOLE
+    from headprep.pipeline.cache_tools import run_prune
+    from headprep.pipeline.console import CONSOLE
     try:
         code = run_prune(cache, manifest, config, set_ or [], apply, tmp_age, root, CONSOLE)
     except HeadprepError as exc:

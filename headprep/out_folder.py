@@ -13,7 +13,7 @@ command writes anything:
   nothing else is touched) and marks it as its own (with no scans of earlier exports);
 - a path that is a file, or a folder that cannot be created, is E906.
 
-Only what a marker lists is ever deleted (see :mod:`headprep.export_run`).
+Only what a marker lists is ever deleted (see :mod:`headprep.export.run`).
 
 Errors: E905 output folder not made by headprep (or by another command); E906 --out is
 not a usable folder.

@@ -8,6 +8,9 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import pytest  # noqa: E402
 import trimesh  # noqa: E402
 
+# fixtures shared across folders (the stage-2 tests in tests/train use the trained model too)
+pytest_plugins = ["fixtures_flame", "fixtures_trained"]
+
 
 def pytest_collection_modifyitems(config, items):
     try:
@@ -37,7 +40,7 @@ def tmp_cache(tmp_path):
 @pytest.fixture(scope="session")
 def demo_data(tmp_path_factory):
     """Three demo scans with ground truth (built once per session)."""
-    from headprep.demo import build_demo
+    from headprep.demo.build import build_demo
 
     out = tmp_path_factory.mktemp("demo")
     build_demo(out, n_scans=3, seed=0)

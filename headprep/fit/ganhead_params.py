@@ -22,14 +22,14 @@ log(Q R0)`` and ``transl = scale (Q J0 - J0 + Q (transl_fit - b)) - zc e_z``.
 Units: the reference's ``preprocess.py`` converts no unit, it reads the OBJ's raw numbers,
 so in the authors' own pkls scan'' is in the OBJ's units and ``scale`` absorbs them. The
 metres used here equal that reading for scans in metres, which is what ``headprep export
-ganhead`` writes (its ``<id>.obj`` copy). :mod:`headprep.import_fits` reads pkls the
+ganhead`` writes (its ``<id>.obj`` copy). :mod:`headprep.export.import_fits` reads pkls the
 reference's way (raw numbers).
 
 Reading a pkl (:func:`load_ganhead_pkl`) goes through the project's restricted unpickler
 (:mod:`headprep.flame.safe_pickle`); a refused or unreadable file is E632.
 
 The other direction, a pkl -> a fit-flame Output (:func:`fit_from_ganhead`, for
-``headprep import ganhead-fits``: :mod:`headprep.import_fits` says how the result is keyed
+``headprep import ganhead-fits``: :mod:`headprep.export.import_fits` says how the result is keyed
 and found), reads the relation the reference's way, on the raw numbers of the mesh the pkl
 describes: ``T_scan_to_flame = [D / scale | -(zc e_z + transl) / scale]`` with ``D = diag(1,
 -1, -1)``, then composed with the similarity that ties that mesh to the manifest's scan
@@ -164,7 +164,7 @@ def load_ganhead_pkl(path: str | Path) -> dict:
 
     Returns:
         The file's dict, values as plain data (arrays stay arrays; shapes are not checked
-        here: :func:`headprep.import_fits.check_params`).
+        here: :func:`headprep.export.import_fits.check_params`).
 
     Raises:
         GanheadPklError: E632 naming the file (refused global, not a pickle, not a dict).
@@ -314,8 +314,8 @@ def fit_from_ganhead(cfg, params: dict, scan, flame, rng, ref=None, ref_path: Pa
     """A fit-flame Output for ``scan`` from checked pkl ``params`` (``ref``: the mesh the pkl
     describes when it is not ``scan``); returns (Output, info for meta.json). E634 / E635."""
     from headprep.fit.pipeline import IMPLAUSIBLE
+    from headprep.scan.units import nearest_unit
     from headprep.stages.fit_flame import Output
-    from headprep.units import nearest_unit
 
     info: dict = {}
     if ref is None:

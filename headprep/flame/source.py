@@ -41,8 +41,8 @@ from headprep.flame.loader import (
 )
 from headprep.flame.model import FlameModel
 
-if TYPE_CHECKING:  # headprep.config imports the stage modules, which may import this module
-    from headprep.config import FlameConfig
+if TYPE_CHECKING:  # headprep.pipeline.config imports the stage modules, which may import this module
+    from headprep.pipeline.config import FlameConfig
 
 _STANDIN_MEMO: dict[int, FlameModel] = {}
 _FILES_MEMO: dict[tuple, FlameModel] = {}

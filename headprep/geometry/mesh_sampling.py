@@ -1,7 +1,7 @@
 """Surface sampling on triangle meshes: areas, normals, area-weighted and vertex sampling.
 
 Barycentrics follow ``p = b0 * v0 + b1 * v1 + b2 * v2`` with ``(v0, v1, v2) =
-vertices[faces[face_id]]`` (the convention of :meth:`headprep.scan.Scan.colors_at`).
+vertices[faces[face_id]]`` (the convention of :meth:`headprep.scan.load.Scan.colors_at`).
 Every sampler takes a :class:`numpy.random.Generator`; nothing uses a global RNG.
 """
 

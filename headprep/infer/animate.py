@@ -30,6 +30,7 @@ import numpy as np
 from headprep.artifacts import load_npz, write_json
 from headprep.errors import StageError
 from headprep.flame.model import POSE_NAMES
+from headprep.imaging.qa import write_png
 from headprep.infer.avatars import Avatar, LoadedModel
 from headprep.infer.meshes import (
     FRAME,
@@ -40,7 +41,6 @@ from headprep.infer.meshes import (
     render_views,
     write_ply,
 )
-from headprep.qa_images import write_png
 from headprep.train.stage2_config import MeshConfig
 
 PARAM_SIZES = {"expression": 50, **{n: 3 for n in POSE_NAMES}}  # what a frame may set

@@ -1,5 +1,5 @@
 """``headprep evaluate --compare-fits``: per-scan vertex distances between the imported
-FLAME fits (``headprep import ganhead-fits``, :mod:`headprep.import_fits`) and headprep's own.
+FLAME fits (``headprep import ganhead-fits``, :mod:`headprep.export.import_fits`) and headprep's own.
 
 Both fits share FLAME's topology, so vertex ``i`` of one is compared with vertex ``i`` of
 the other. The imported mesh is carried into the scan frame with its own
@@ -90,8 +90,8 @@ def _newest(cache: Cache, scan_id: str, imported: bool) -> Entry | None:
 
 
 def _entries(cfg, manifest, cache: Cache, row, latest: bool) -> tuple[Entry | None, Entry | None]:
-    from headprep.import_fits import with_import
-    from headprep.runner import stage_keys
+    from headprep.export.import_fits import with_import
+    from headprep.pipeline.runner import stage_keys
 
     root = manifest.root
     if latest:

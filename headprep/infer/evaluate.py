@@ -188,7 +188,7 @@ def stage_entries(cfg, manifest, cache: Cache, row, stages, latest: bool = False
     """stage -> the scan's committed output (exact config keys, or the latest with ``latest``)."""
     if latest:
         return {s: latest_entry(cache, s, row.scan_id) for s in stages}
-    from headprep.runner import stage_keys
+    from headprep.pipeline.runner import stage_keys
 
     keys = stage_keys(stages[-1], row, cfg, manifest.root)
     return {s: cache.lookup(s, row.scan_id, keys[s]) for s in stages}

@@ -36,11 +36,11 @@ import torch.nn.functional as F
 from headprep.artifacts import save_npz, write_json
 from headprep.errors import HeadprepError, StageError
 from headprep.flame.model import FlameParams
+from headprep.imaging.qa import write_png
 from headprep.infer.avatars import Avatar, LoadedModel, code_tables
 from headprep.infer.meshes import FRAME, canonical_avatar, pose_avatar, render_views, write_ply
 from headprep.model.ganhead import gather_candidates, select_candidates
 from headprep.model.ganhead_full import GANHeadFull
-from headprep.qa_images import write_png
 from headprep.train.dataset import ScanTrainData
 from headprep.train.stage2_config import MeshConfig
 
@@ -214,9 +214,9 @@ def load_scan(
     cache = Cache(cache_dir)
     stages = ("sample", "fit-flame")
     if pipeline is not None and manifest is not None:
-        from headprep.config import load_config
-        from headprep.manifest import read_manifest
-        from headprep.runner import stage_keys
+        from headprep.pipeline.config import load_config
+        from headprep.pipeline.runner import stage_keys
+        from headprep.scan.manifest import read_manifest
 
         m = read_manifest(manifest, root)
         rows = [r for r in m.rows if r.scan_id == scan_id]
@@ -255,7 +255,7 @@ def scan_ids_of(
     if split is not None:
         if manifest is None:
             raise StageError("E902", "--split needs --manifest", "e.g. --manifest manifest.csv --split test")
-        from headprep.manifest import read_manifest
+        from headprep.scan.manifest import read_manifest
 
         ids += [
             r.scan_id for r in read_manifest(manifest, root).rows if r.split == split and r.scan_id not in ids

@@ -23,7 +23,7 @@ import torch
 
 from headprep.flame.model import FlameParams
 from headprep.geometry.mesh_sampling import vertex_normals
-from headprep.geometry.ortho_render import render_yaw_views, to_uint8
+from headprep.imaging.ortho import render_yaw_views, to_uint8
 from headprep.infer.avatars import Avatar, LoadedModel
 from headprep.model.canonical_mesh import CanonicalMesh, extract_canonical
 from headprep.train.precompute import skin_vertices

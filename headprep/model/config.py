@@ -277,7 +277,7 @@ class TrainConfig(StageConfig):
         32-wide C and a few hundred steps, at 0.2 the learned weights stall at one constant
         output over the whole head (0.89 on the head bone, L1 0.22 to FLAME's); at 2.0 they
         reach a median L1 of 0.06 in 400 steps on the demo data
-        (tests/model/test_train_issue_demo_overfit.py).
+        (tests/train/test_demo_overfit.py).
         """
         return cls(
             flame_weight_w=2.0,

@@ -54,11 +54,11 @@ from pydantic import Field
 from headprep.artifacts import read_json, write_json
 from headprep.errors import ContractError, StageError
 from headprep.geometry import mesh_repair as mr
-from headprep.scan import Scan
+from headprep.scan.load import Scan
+from headprep.scan.units import UNIT_TO_M
 from headprep.stages import clean_meshlab as pm
 from headprep.stages.base import StageConfig, StageSpec
 from headprep.stages.clean_meshlab import Mesh
-from headprep.units import UNIT_TO_M
 
 LOG = logging.getLogger("headprep")
 STAGE_VERSION = 1

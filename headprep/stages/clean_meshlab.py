@@ -17,7 +17,7 @@ import numpy as np
 from headprep.artifacts import load_npz, save_npz
 from headprep.errors import StageError
 from headprep.geometry import mesh_repair as mr
-from headprep.scan import Scan
+from headprep.scan.load import Scan
 
 
 @dataclass(frozen=True)

@@ -2,7 +2,7 @@
 
 Per view: dlib's HOG frontal detector (``upsample``, top-scoring box above
 ``score_threshold``; searched inside the view's mask box for speed) and the 68-point
-predictor at sub-pixel precision (:mod:`headprep.face2d`). Each point is lifted by casting
+predictor at sub-pixel precision (:mod:`headprep.imaging.face2d`). Each point is lifted by casting
 its camera ray onto the scan mesh (embree; exact face id + barycentrics) and the views are
 fused per landmark with outlier rejection (:mod:`headprep.stages.lift`). Points are in
 iBUG order: 0-16 jaw line (dlib follows the 2D silhouette there: weak), 17-67 inner.
@@ -10,7 +10,7 @@ iBUG order: 0-16 jaw line (dlib follows the 2D silhouette there: weak), 17-67 in
 Detection image: ``image = "auto"`` uses the unlit albedo when the scan has a texture or
 vertex colours and the lit render otherwise.
 
-Unit: the stage also finds the scan's unit (:mod:`headprep.units`): the outer eye corners
+Unit: the stage also finds the scan's unit (:mod:`headprep.scan.units`): the outer eye corners
 lifted in every view give the inter-ocular distance in scan units, which against the
 human prior gives metres per unit; snapped to mm/cm/dm/m/in or kept as the estimate, and
 compared with the declared unit (``unit_source``, ``flags``). The lengths of the config
@@ -33,13 +33,14 @@ from typing import ClassVar, Literal
 import numpy as np
 from pydantic import Field
 
-from headprep import face2d, units
 from headprep.artifacts import load_npz, read_json, save_npz, write_json
 from headprep.errors import ContractError, StageError
 from headprep.geometry.cameras import project
 from headprep.geometry.raycast import MeshRaycaster
-from headprep.qa_images import CYAN, GREEN, RED, YELLOW, contact_sheet, draw_points, read_png, write_png
-from headprep.scan import UNIT_TO_M, Scan
+from headprep.imaging import face2d
+from headprep.imaging.qa import CYAN, GREEN, RED, YELLOW, contact_sheet, draw_points, read_png, write_png
+from headprep.scan import units
+from headprep.scan.load import UNIT_TO_M, Scan
 from headprep.stages import lift
 from headprep.stages.base import StageConfig, StageSpec
 
@@ -107,7 +108,7 @@ class Output:
     image_kind: str = "unlit"  # "lit" or "unlit": which render dlib saw
     warnings: tuple[str, ...] = ()
     m_per_unit: float = float("nan")  # metres per scan unit (NaN: only in hand-made outputs)
-    unit_source: str = "declared"  # declared | snapped | estimated | unchecked (headprep.units)
+    unit_source: str = "declared"  # declared | snapped | estimated | unchecked (headprep.scan.units)
     declared_unit: str = ""  # the manifest's unit ("auto" when not declared)
     unit_estimate: float = float("nan")  # metres per unit from the inter-ocular distance
 

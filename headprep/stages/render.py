@@ -21,7 +21,7 @@ perpendicular pair of +-x/+-y/+-z axes (24) is rendered frontally at ``probe_siz
 the pair where dlib's face detector scores highest, among those where the nose points at
 the camera, is kept (``axes_source = "probe"``, scores in ``output.json``).
 
-Backends: see :mod:`headprep.render_backends` (``auto`` = pyrender when an OpenGL context
+Backends: see :mod:`headprep.imaging.backends` (``auto`` = pyrender when an OpenGL context
 can be made, else the embree ray caster).
 
 Storage (issue 16): ``rgb_lit.webp`` / ``rgb_unlit.webp`` (lossless WebP, views one under the
@@ -51,7 +51,6 @@ from typing import ClassVar, Literal
 import numpy as np
 from pydantic import Field
 
-from headprep import render_backends as rb
 from headprep.artifacts import (
     load_npz,
     pack_bool,
@@ -65,8 +64,9 @@ from headprep.artifacts import (
 from headprep.errors import ContractError, StageError
 from headprep.geometry import cameras
 from headprep.geometry.frames import axis_vector
-from headprep.qa_images import contact_sheet, write_png
-from headprep.scan import Scan
+from headprep.imaging import backends as rb
+from headprep.imaging.qa import contact_sheet, write_png
+from headprep.scan.load import Scan
 from headprep.stages.base import StageConfig, StageSpec
 
 LOG = logging.getLogger("headprep")
@@ -426,7 +426,7 @@ def probe_orientation(scan: Scan, backend, cfg: Config) -> tuple[str, str, dict]
     ``nose_gap`` = eye-corner depth - nose depth in scan units (> 0: nose towards the
     camera), None where no face was found.
     """
-    from headprep import face2d
+    from headprep.imaging import face2d
 
     found: dict[str, dict] = {}
     best, best_key = None, (False, -np.inf)

@@ -28,7 +28,7 @@ parameters (``6 transl`` included).
    orientation ``R_y R_fit``; ``view_global_orient[k] = log(R_y R_fit)`` is stored (GANHead's
    ``rectify_pose``). Orthographic over [-1, 1]^2 from +z, image right = +x, up = +y,
    ``view_size`` px; unlit RGB and normal maps ``0.5 n + 0.5``, white background, uint8
-   (:mod:`headprep.geometry.ortho_render`, embree).
+   (:mod:`headprep.imaging.ortho`, embree).
 4. **QA**: ``qa_sample.png`` (views, normals, a winding-number slice through J0 and the
    near-surface points next to it).
 
@@ -74,9 +74,9 @@ from headprep.artifacts import (
 from headprep.errors import ContractError, StageError
 from headprep.geometry.frames import apply, flame_to_train
 from headprep.geometry.mesh_sampling import bary_points, face_areas_normals, sample_area, vertex_normals
-from headprep.geometry.ortho_render import render_yaw_views, yaw_rotation
 from headprep.geometry.winding import inside_labels, winding_numbers
-from headprep.scan import Scan
+from headprep.imaging.ortho import render_yaw_views, yaw_rotation
+from headprep.scan.load import Scan
 from headprep.stages.base import StageConfig, StageSpec
 from headprep.stages.fit_check import fitted_vertices
 from headprep.stages.sample_qa import qa_sample_image
@@ -229,7 +229,7 @@ class Output:
     def save(self, dir: Path) -> None:
         """Write ``artifact.npz`` (arrays, compact: module docstring), ``view_rgb.webp``,
         ``view_normal.webp``, ``output.json`` (scalars) and ``qa_sample.png``."""
-        from headprep.qa_images import write_png
+        from headprep.imaging.qa import write_png
 
         dir = Path(dir)
         arrays, scalars = {}, {"VERSION": self.VERSION}

@@ -27,7 +27,7 @@ def _slice_image(w: np.ndarray, threshold: float) -> np.ndarray:
 
 
 def _points_image(out, size: int = 256) -> np.ndarray:
-    from headprep.qa_images import draw_points
+    from headprep.imaging.qa import draw_points
 
     img = np.full((size, size, 3), 255, dtype=np.uint8)
     n_near = out.n_near_face + out.n_near_rest
@@ -44,7 +44,7 @@ def _points_image(out, size: int = 256) -> np.ndarray:
 
 def qa_sample_image(out) -> np.ndarray:
     """uint8 RGB preview of a sample :class:`~headprep.stages.sample.Output`."""
-    from headprep.qa_images import contact_sheet
+    from headprep.imaging.qa import contact_sheet
 
     k = len(out.view_yaw)
     deg = np.degrees(out.view_yaw)

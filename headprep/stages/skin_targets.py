@@ -39,7 +39,7 @@ from headprep.artifacts import (
 from headprep.errors import ContractError, StageError
 from headprep.geometry.closest import ClosestPointQuery
 from headprep.geometry.frames import TRAIN_SCALE, apply
-from headprep.scan import Scan
+from headprep.scan.load import Scan
 from headprep.stages.base import StageConfig, StageSpec
 from headprep.stages.fit_check import fitted_vertices
 

@@ -111,9 +111,9 @@ def cache_dataset(
 ) -> Stage1Dataset:
     """A lazy :class:`Stage1Dataset` over the cached stage outputs of the manifest's scans."""
     from headprep.cache import Cache
-    from headprep.config import load_config
-    from headprep.manifest import read_manifest
-    from headprep.runner import select_rows, stage_keys
+    from headprep.pipeline.config import load_config
+    from headprep.pipeline.runner import select_rows, stage_keys
+    from headprep.scan.manifest import read_manifest
 
     d = cfg.data
     manifest = read_manifest(d.manifest, d.root or None)

@@ -8,7 +8,7 @@ Per scan (reference/ganhead.md §2.9, our own implementation):
    global orientation ``view_global_orient[k]``, which is what the sample stage's yaw turn
    about the root joint is) with the stage-1 deformer.
 3. **Cast** one orthographic ray per pixel, exactly the sample stage's camera
-   (:mod:`headprep.geometry.ortho_render`: pixel (i, j) looks along -z through
+   (:mod:`headprep.imaging.ortho`: pixel (i, j) looks along -z through
    ``x = e (-1 + (2 j + 1) / S)``, ``y = e (1 - (2 i + 1) / S)``), onto the posed mesh
    with embree (:class:`headprep.geometry.raycast.MeshRaycaster`, float64 hit points).
 4. **Root-find** every hit: Broyden on ``forward(x) - x_d`` started at the hit's
@@ -41,8 +41,8 @@ from torch import Tensor
 from headprep.artifacts import canonical_json, load_npz, read_json, save_npz, write_json
 from headprep.errors import StageError
 from headprep.flame.model import FlameParams
-from headprep.geometry.ortho_render import pixel_centres
 from headprep.geometry.raycast import MeshRaycaster
+from headprep.imaging.ortho import pixel_centres
 from headprep.model.broyden import BroydenResult, broyden
 from headprep.model.canonical_mesh import extract_canonical
 from headprep.model.deformer import ForwardDeformer, blend

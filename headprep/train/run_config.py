@@ -13,8 +13,8 @@ from typing import Literal
 
 from pydantic import Field
 
-from headprep.config import FlameConfig, load_toml_config
 from headprep.model.config import ModelConfig, TrainConfig
+from headprep.pipeline.config import FlameConfig, load_toml_config
 from headprep.stages.base import StageConfig
 from headprep.train.stage2_config import Stage2Config
 

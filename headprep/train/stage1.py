@@ -22,10 +22,10 @@ from pathlib import Path
 import torch
 from torch.utils.data import DataLoader
 
-from headprep.console import CONSOLE
 from headprep.errors import StageError
 from headprep.flame.model import FlameModel
 from headprep.model.ganhead import GANHead
+from headprep.pipeline.console import CONSOLE
 from headprep.train import ddp
 from headprep.train.checkpoint import load_checkpoint, restore, save_checkpoint
 from headprep.train.dataset import Stage1Dataset, StepSampler, collate

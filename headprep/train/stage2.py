@@ -30,10 +30,10 @@ import torch
 from torch.utils.data import DataLoader
 
 from headprep.artifacts import read_json, write_json
-from headprep.console import CONSOLE
 from headprep.errors import StageError
 from headprep.flame.model import FlameModel
 from headprep.model.ganhead_full import GANHeadFull, coarse_state_hash
+from headprep.pipeline.console import CONSOLE
 from headprep.train import ddp
 from headprep.train.checkpoint import load_checkpoint, restore
 from headprep.train.dataset import Stage1Dataset, StepSampler

@@ -178,7 +178,7 @@ def synthetic_scans(
         with_nn: compute nearest-surface FLAME targets (face id + barycentrics) for every
             occupancy point against the posed FLAME mesh (no hair).
         n_views: stage-2 training views per scan (0: none), rendered like the sample stage's
-            (:func:`headprep.geometry.ortho_render.render_yaw_views`: yaw ``2 pi k / n_views``
+            (:func:`headprep.imaging.ortho.render_yaw_views`: yaw ``2 pi k / n_views``
             about the posed root joint, orthographic, the colour of :func:`synthetic_color`).
         view_size: view size in pixels.
         view_extent: half-width of the orthographic window (training units).
@@ -244,7 +244,7 @@ def _views(
     from scipy.spatial.transform import Rotation
 
     from headprep.geometry.mesh_sampling import bary_points, vertex_normals
-    from headprep.geometry.ortho_render import render_yaw_views, yaw_rotation
+    from headprep.imaging.ortho import render_yaw_views, yaw_rotation
 
     T = flame_to_train(model.v_template)
     p = FlameParams.from_numpy({k: np.asarray(v)[None] for k, v in params.items()})

@@ -51,7 +51,7 @@ def fake_specs() -> dict:
 
 def use_fake_stages() -> None:
     """In this process, the runner and the CLI see the fake stages instead of the real ones."""
-    import headprep.runner as runner
+    import headprep.pipeline.runner as runner
     import headprep.stages as stages
 
     specs = fake_specs()
@@ -153,7 +153,7 @@ def chaos_chain(task, die_before=(), die_after_first=()):
     for the scans in ``die_before`` before anything, and for those in ``die_after_first``
     right after committing the chain's first stage."""
     use_fake_stages()
-    from headprep.runner import execute_chain
+    from headprep.pipeline.runner import execute_chain
 
     sid = task.row.scan_id
     if sid in die_before:

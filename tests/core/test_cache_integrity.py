@@ -19,7 +19,7 @@ from headprep.cache import Cache, check_entry, load_output
 from headprep.cli import app
 from headprep.errors import CacheError
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "robust"))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "pipeline"))
 from robust_helpers import cache_files, run_args, run_cli  # noqa: E402
 
 RUNNER = CliRunner()
@@ -325,7 +325,7 @@ def test_cache_verify_without_a_cache_is_a_usage_error(tmp_path):
 
 @pytest.fixture
 def tiny_manifest(tmp_path):
-    from headprep.manifest import glob_manifest, write_manifest
+    from headprep.scan.manifest import glob_manifest, write_manifest
 
     data = tmp_path / "data"
     data.mkdir()
@@ -336,9 +336,9 @@ def tiny_manifest(tmp_path):
 
 
 def test_cache_prune_cli(tmp_cache, tiny_manifest):
-    from headprep.config import load_config
-    from headprep.manifest import read_manifest
-    from headprep.runner import stage_keys
+    from headprep.pipeline.config import load_config
+    from headprep.pipeline.runner import stage_keys
+    from headprep.scan.manifest import read_manifest
     from headprep.stages import built_stages
 
     m = read_manifest(tiny_manifest)
@@ -407,7 +407,7 @@ def test_cache_prune_usage_errors(tmp_cache, tiny_manifest):
 @pytest.fixture(scope="module")
 def demo_cache(tmp_path_factory):
     """One demo scan and the cache of an uninterrupted run of every stage on it."""
-    from headprep.demo import build_demo
+    from headprep.demo.build import build_demo
 
     demo = tmp_path_factory.mktemp("integrity_demo")
     build_demo(demo, n_scans=1, seed=3)

@@ -12,14 +12,14 @@ import trimesh
 from rich.console import Console
 from typer.testing import CliRunner
 
-import headprep.runner as runner
+import headprep.pipeline.runner as runner
 import headprep.stages as stages
 from headprep.artifacts import write_json
 from headprep.cli import app
-from headprep.config import load_config
-from headprep.executors import InProcess
-from headprep.manifest import read_manifest
-from headprep.report_text import print_status, print_summary
+from headprep.pipeline.config import load_config
+from headprep.pipeline.executors import InProcess
+from headprep.report.text import print_status, print_summary
+from headprep.scan.manifest import read_manifest
 from headprep.stages.base import StageSpec
 
 FLAGS = {"s1": (False, ("lmk_rms_high", "betas_extreme")), "s2": (True, ("scale_estimated",))}

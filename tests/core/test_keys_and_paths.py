@@ -10,9 +10,11 @@ import pytest
 import trimesh
 from PIL import Image
 
-from headprep.config import load_config
 from headprep.errors import InputError
-from headprep.manifest import (
+from headprep.pipeline.config import load_config
+from headprep.pipeline.runner import scan_hash, stage_keys
+from headprep.scan.load import file_sha256, load_scan, scan_inputs
+from headprep.scan.manifest import (
     SCAN_ID_MAX,
     ScanRow,
     faceverse_manifest,
@@ -21,8 +23,6 @@ from headprep.manifest import (
     scan_id_problem,
     write_manifest,
 )
-from headprep.runner import scan_hash, stage_keys
-from headprep.scan import file_sha256, load_scan, scan_inputs
 
 
 def _png(path, value, size=8):

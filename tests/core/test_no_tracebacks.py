@@ -18,8 +18,8 @@ import fs_faults
 import pytest
 import trimesh
 
-from headprep.config import PipelineConfig, load_config
-from headprep.executors import InProcess, LocalPool
+from headprep.pipeline.config import PipelineConfig, load_config
+from headprep.pipeline.executors import InProcess, LocalPool
 
 HERE = Path(__file__).resolve().parent
 LONG = "x" * 300  # one path component longer than any file system's NAME_MAX (255)
@@ -35,7 +35,7 @@ def headprep(*args, fake: bool = False, fault: str | None = None, fault_root=Non
         code.append("fs_faults.use_fake_stages()")
     if fault and after_preflight:
         code += [
-            "import headprep.preflight as P",
+            "import headprep.pipeline.preflight as P",
             "_checks = P.preflight",
             f"P.preflight = lambda *a, **k: (_checks(*a, **k), fs_faults.{fault}({str(fault_root)!r}))[0]",
         ]
@@ -284,8 +284,8 @@ def test_a_killed_pool_worker_fails_only_its_own_scan(tmp_path, monkeypatch):
     """2 workers, 4 scans: s1's worker is killed before it starts (its render was cached
     before the run), s2's right after it committed render. Only s1 and s2 fail (E698, at
     landmarks); s0 and s3 finish; s1's render counts as cached, s2's as computed."""
-    import headprep.runner as runner
-    from headprep.manifest import read_manifest
+    import headprep.pipeline.runner as runner
+    from headprep.scan.manifest import read_manifest
 
     root = tmp_path / "data"
     root.mkdir()
@@ -340,7 +340,7 @@ def test_in_process_tasks_run_pinned_and_the_process_is_restored(monkeypatch):
     limited too), then gives the process its own settings back."""
     from threadpoolctl import threadpool_info, threadpool_limits
 
-    from headprep.executors import THREAD_VARS
+    from headprep.pipeline.executors import THREAD_VARS
 
     for var in THREAD_VARS:
         monkeypatch.delenv(var, raising=False)

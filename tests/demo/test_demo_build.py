@@ -12,11 +12,11 @@ from scipy.spatial import cKDTree
 from trimesh.grouping import group_rows
 
 from headprep.artifacts import load_npz
-from headprep.demo import N_HOLES, build_demo
+from headprep.demo.build import N_HOLES, build_demo
 from headprep.flame.model import FlameParams
 from headprep.flame.standin import make_standin
-from headprep.manifest import COLUMNS, read_manifest
-from headprep.scan import file_sha256, load_scan
+from headprep.scan.load import file_sha256, load_scan
+from headprep.scan.manifest import COLUMNS, read_manifest
 
 N_SCANS = 3  # the shared ``demo_data`` fixture (tests/conftest.py)
 POSE_KEYS = ("global_orient", "neck_pose", "jaw_pose", "leye_pose", "reye_pose", "transl")

@@ -84,7 +84,7 @@ def standin():
 def demo(demo_data):
     """[(scan, ground truth)] of the session's demo scans (millimetres)."""
     from headprep.artifacts import load_npz
-    from headprep.scan import load_scan
+    from headprep.scan.load import load_scan
 
     out = []
     for gt_path in sorted((demo_data / "ground_truth").glob("*.npz")):

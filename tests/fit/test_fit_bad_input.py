@@ -9,7 +9,7 @@ from conftest import Landmarks, face_errors, noisy_landmarks, run_fit
 from headprep.errors import StageError
 from headprep.fit import optimize
 from headprep.fit.ganhead_params import from_ganhead, load_ganhead_pkl, save_ganhead_pkl, to_ganhead
-from headprep.scan import Scan
+from headprep.scan.load import Scan
 from headprep.stages import fit_flame as ff
 
 RECOVERY_MEDIAN_MM = 1.5

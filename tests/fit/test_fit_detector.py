@@ -5,7 +5,7 @@ import pytest
 
 from headprep.artifacts import load_npz
 from headprep.flame.standin import make_standin
-from headprep.scan import load_scan
+from headprep.scan.load import load_scan
 from headprep.stages import fit_flame as ff
 from headprep.stages import landmarks, render
 

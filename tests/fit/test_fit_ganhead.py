@@ -13,7 +13,7 @@ from headprep.fit.ganhead_params import (
     to_ganhead,
 )
 from headprep.geometry.frames import similarity
-from headprep.scan import Scan
+from headprep.scan.load import Scan
 from headprep.stages.fit_flame import Output
 
 REL = 1e-5  # the round-trip tolerance, relative to the scan's extent

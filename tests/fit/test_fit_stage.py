@@ -11,7 +11,7 @@ from conftest import Landmarks, face_errors, noisy_landmarks, run_fit
 from scipy.spatial.transform import Rotation
 
 from headprep.geometry.frames import apply, similarity
-from headprep.scan import Scan
+from headprep.scan.load import Scan
 from headprep.stages import fit_flame as ff
 
 # the acceptance figures (mm, FLAME face region, fitted vs true mesh, scan frame)

@@ -6,10 +6,10 @@ from typer.testing import CliRunner
 
 import headprep.flame.source as source
 from headprep.cli import app
+from headprep.imaging.qa import read_png
 from headprep.infer.avatars import Avatar, gaussian_rows, sample_avatars, training_avatar
 from headprep.infer.generate import GenerateSettings, generate, write_avatar
 from headprep.infer.meshes import GREY
-from headprep.qa_images import read_png
 from headprep.train.stage2_config import MeshConfig
 
 MESH = MeshConfig(resolution=48, coarse_resolution=16)

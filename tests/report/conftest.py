@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 
 from headprep.cache import Cache
-from headprep.config import load_config
 from headprep.geometry.frames import apply, flame_to_train, similarity
 from headprep.geometry.mesh_sampling import bary_points, sample_area
-from headprep.manifest import read_manifest
-from headprep.runner import stage_keys
+from headprep.pipeline.config import load_config
+from headprep.pipeline.runner import stage_keys
+from headprep.scan.manifest import read_manifest
 
 N_GT = 3000  # scan surface samples per fake scan (evaluate with n_points >= this: no subsampling)
 
@@ -160,7 +160,7 @@ def _sample(flame, spec: FakeScan):
 def _render_files(sid: str):
     """A render entry's files, as far as the report reads them: output.json, qa_render.png."""
     from headprep.artifacts import write_json
-    from headprep.qa_images import write_png
+    from headprep.imaging.qa import write_png
 
     def fill(d: Path) -> None:
         names = ["yaw-30", "yaw+0", "yaw+30"]
@@ -232,7 +232,7 @@ def fake_run(tmp_path, flame):
     from headprep.artifacts import save_npz
     from headprep.infer.eval_tables import write_tables
     from headprep.infer.evaluate import EvalSettings, evaluate
-    from headprep.runner import select_rows
+    from headprep.pipeline.runner import select_rows
 
     specs = [
         FakeScan("s0"),

@@ -12,7 +12,7 @@ from headprep.geometry.frames import apply, flame_to_train
 from headprep.geometry.mesh_sampling import face_areas_normals
 from headprep.infer.eval_tables import write_tables
 from headprep.infer.evaluate import METHOD_FLAME, METHOD_MODEL, EvalSettings, evaluate
-from headprep.runner import select_rows
+from headprep.pipeline.runner import select_rows
 from headprep.tolerances import TOL
 
 SETTINGS = EvalSettings(n_points=N_GT)

@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from headprep.report import build_report
-from headprep.runner import select_rows
+from headprep.pipeline.runner import select_rows
+from headprep.report.build import build_report
 
 BROWSERS = ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable")
 WINDOW = (1280, 1000)  # px: the "first screen"

@@ -9,8 +9,8 @@ from PIL import Image
 from typer.testing import CliRunner
 
 from headprep.cli import app
-from headprep.report import build_report
-from headprep.runner import select_rows
+from headprep.pipeline.runner import select_rows
+from headprep.report.build import build_report
 
 VOID = {"meta", "img", "br", "hr", "input", "link", "source", "col", "area", "base", "wbr"}
 SVG_LEAF = {"polyline", "line", "rect", "circle", "path"}
@@ -141,8 +141,8 @@ def test_report_cli_copy_mode_writes_files(fake_run, tmp_path):
 def test_report_stale_outputs_and_latest_mode(fake_run, tmp_path):
     """Another fit-flame config: exact keys call the outputs stale (amber); --latest shows them."""
     from headprep.cache import Cache
-    from headprep.config import load_config
-    from headprep.report import collect_scan
+    from headprep.pipeline.config import load_config
+    from headprep.report.build import collect_scan
     from headprep.stages import built_stages
 
     _, manifest, cache_root, _ = fake_run

@@ -10,9 +10,9 @@ from conftest import FakeScan, make_fake_cache
 
 from headprep.artifacts import save_npz
 from headprep.geometry.frames import similarity
-from headprep.qa_images import CYAN, YELLOW
-from headprep.report import build_report
-from headprep.runner import select_rows
+from headprep.imaging.qa import CYAN, YELLOW
+from headprep.pipeline.runner import select_rows
+from headprep.report.build import build_report
 
 
 class TableRows(HTMLParser):
@@ -114,7 +114,7 @@ def test_problem_count_is_red_only_when_there_are_problems(fake_run, tmp_path, f
 def test_errors_against_the_truth_are_table_columns(tmp_path, flame):
     """Demo truth beside the manifest: the fit is 1 mm off every true vertex (so median =
     p95 = 1 mm); the landmarks 5 % of the inter-ocular distance off all but one point."""
-    from headprep.report import collect_scan  # noqa: F401 (the page's data model stays importable)
+    from headprep.report.build import collect_scan  # noqa: F401 (the page's data model stays importable)
 
     cfg, manifest, cache_root = make_fake_cache(tmp_path, flame, [FakeScan("s0"), FakeScan("s1")])
     # the fake fit: FLAME-frame template, scan = 1000 x FLAME (mm); truth 1 mm along +x

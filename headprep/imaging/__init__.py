@@ -1,0 +1,1 @@
+"""Pictures: the GL/ray-cast render back-ends, the orthographic rasteriser, the dlib wrapper, QA drawing."""

@@ -1,0 +1,1 @@
+"""Scans as files: loading meshes and textures, manifests, units, path checks."""

@@ -1,0 +1,181 @@
+"""clean: what each repair counts, two heads in one file, untouched scans passed on as they
+are, the working copy, save/load and the config's cache keys (small synthetic meshes)."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import trimesh
+from clean_cases import add_debris, add_fan, add_unreferenced, duplicate_vertices, punch_hole, second_head
+
+from headprep.errors import StageError
+from headprep.geometry import mesh_repair as mr
+from headprep.scan.load import Scan
+from headprep.stages import clean
+
+
+def _sphere(radius=100.0, subdivisions=4, seam=True) -> Scan:
+    """A closed sphere (mm) with per-vertex uv; ``seam``: the x < 0 half's vertices are
+    copies with their own uv (a UV seam along x = 0, as scanners' atlases have)."""
+    m = trimesh.creation.icosphere(subdivisions=subdivisions, radius=radius)
+    V, F = np.array(m.vertices), np.array(m.faces)
+    uv = 0.5 + 0.4 * V[:, :2] / radius
+    if seam:
+        left = V[F].mean(1)[:, 0] < 0
+        used = np.unique(F[left])
+        copy = np.full(len(V), -1)
+        copy[used] = len(V) + np.arange(len(used))
+        F = F.copy()
+        F[left] = copy[F[left]]
+        V = np.concatenate([V, V[used]])
+        uv = np.concatenate([uv, 0.5 * uv[used] + np.array([0.5, 0.0])])  # never equal to uv
+        keep = np.unique(F)  # the originals only the left half used are gone
+        remap = np.full(len(V), -1)
+        remap[keep] = np.arange(len(keep))
+        V, F, uv = V[keep], remap[F], uv[keep]
+    return Scan("ball", V, F, unit="mm", uv=uv, texture=np.full((8, 8, 3), 200, np.uint8), source="ball.obj")
+
+
+def _run(scan, **cfg):
+    return clean.run(clean.Config(**cfg), {}, scan, rng=np.random.default_rng(0))
+
+
+def test_an_untouched_scan_is_passed_on_as_it_is():
+    scan = _sphere()
+    out = _run(scan)
+    assert not out.changed and out.mesh is None and out.working is None
+    assert not any(out.counts.values())  # the seam's copies are not duplicates
+    for kind in ("raw", "working", "full"):
+        assert clean.scan_for(scan, out, kind) is scan
+    assert out.qa_line.startswith("unchanged")
+    off = _run(scan, enabled=False)
+    assert not off.changed and clean.scan_for(scan, off, "full") is scan
+
+
+def test_each_repair_is_counted_and_the_result_is_closed():
+    base = _sphere()
+    rng = np.random.default_rng(1)
+    scan = punch_hole(base, np.array([0.0, 0.0, 100.0]), 10.0)  # 2 cm across, rim < 10 cm
+    scan = add_debris(scan, np.array([[300.0, 0, 0], [0, 300.0, 0]]), 2.0)
+    scan, n_dup = duplicate_vertices(scan, 50, rng)
+    scan = add_unreferenced(scan, 4)
+    scan, _ = add_fan(scan, np.array([0.0, 0.0, -100.0]))
+    zero = np.array([[0, 0, 1]])  # zero area
+    scan = dataclasses.replace(scan, faces=np.concatenate([scan.faces, zero, scan.faces[:2]]))  # + duplicates
+    out = _run(scan)
+    c = out.counts
+    assert c["duplicate_vertices"] == n_dup and c["unreferenced_vertices"] >= 4
+    assert c["zero_area_faces"] == 1 and c["duplicate_faces"] == 2
+    assert c["non_manifold_faces"] >= 1  # the fan: its edge had 5 faces
+    # the two balls (80 faces each), and what the fan repair leaves hanging by a vertex
+    assert c["components_removed"] >= 2 and 160 <= c["component_faces_removed"] <= 163
+    assert c["holes_closed"] >= 1 and c["hole_faces_added"] > 0
+    assert out.changed and out.mesh is not None
+    m = out.mesh
+    welded = trimesh.Trimesh(m.vertices, m.faces, process=False)
+    welded.merge_vertices()  # the seam's copies
+    edges = np.sort(welded.edges, axis=1)
+    _, per_edge = np.unique(edges, axis=0, return_counts=True)
+    assert (per_edge == 2).all()  # closed and manifold: no hole, no fan
+    assert m.uv is not None and len(m.uv) == len(m.vertices)
+    np.testing.assert_allclose(np.linalg.norm(m.vertices, axis=1), 100.0, rtol=0, atol=2.0)  # no debris
+    for word in ("duplicate vertices merged", "components dropped", "holes closed"):
+        assert word in out.qa_line
+
+
+def test_a_hole_longer_than_the_limit_stays_open_and_auto_units_are_guessed():
+    scan = punch_hole(_sphere(seam=False), np.array([0.0, 0.0, 100.0]), 30.0)  # rim 31 cm
+    assert _run(scan).counts["holes_closed"] == 0
+    assert _run(scan, max_hole_m=0.5).counts["holes_closed"] == 1
+    auto = dataclasses.replace(scan, unit="auto")  # 200 units across: guessed mm
+    out = _run(auto, max_hole_m=0.5)
+    assert (
+        out.size_unit == "mm"
+        and out.size_unit_source.startswith("guessed")
+        and out.counts["holes_closed"] == 1
+    )
+    metres = dataclasses.replace(scan, unit="auto", vertices=scan.vertices / 1000.0)
+    assert _run(metres).size_unit == "m"
+    wrong = dataclasses.replace(scan, unit="m")  # mm numbers declared m: cleaned as mm
+    out = _run(wrong, max_hole_m=0.5)
+    assert out.size_unit == "mm" and "m declared" in out.size_unit_source and out.counts["holes_closed"] == 1
+
+
+def test_two_heads_in_one_file_fail_naming_both_components():
+    scan = second_head(_sphere(seam=False), np.array([400.0, 0.0, 0.0]))
+    with pytest.raises(StageError) as e:
+        _run(scan)
+    msg = e.value.message
+    assert e.value.code == "E641" and "'ball'" in msg and "ball.obj" in msg
+    assert "component 0" in msg and "component 1" in msg and "two heads" in msg
+    assert "split the file" in e.value.hint and "second_head_ratio" in e.value.hint
+    # a small second part is debris or an accessory, not a head; touching parts are one head
+    small = second_head(_sphere(seam=False), np.array([400.0, 0.0, 0.0]))
+    n = len(small.vertices) // 2
+    small = dataclasses.replace(
+        small, vertices=np.concatenate([small.vertices[:n], small.vertices[n:] * 0.5])
+    )
+    assert _run(small).counts["components_removed"] == 0
+    inner = second_head(_sphere(seam=False), np.zeros(3))
+    inner = dataclasses.replace(
+        inner, vertices=np.concatenate([inner.vertices[:n], inner.vertices[n:] * 0.8])
+    )  # a shell inside the head (hair cap, skull): one part
+    assert not _run(inner).changed
+
+
+def test_working_copy_above_the_budget():
+    scan = _sphere(subdivisions=5)  # 20,480 faces
+    out = _run(scan, face_budget=5000)
+    assert not out.changed and out.mesh is None  # nothing to repair: sample keeps the raw scan
+    assert out.working is not None and out.n_faces_working <= 5000 and out.n_faces == 20480
+    work = clean.scan_for(scan, out, "working")
+    assert (
+        len(work.faces) == out.n_faces_working and work.uv is not None and len(work.uv) == len(work.vertices)
+    )
+    assert work.texture is scan.texture and clean.scan_for(scan, out, "full") is scan
+    np.testing.assert_allclose(np.linalg.norm(work.vertices, axis=1), 100.0, rtol=0, atol=1.5)
+    # uv of the working copy: the seam sides keep their own maps (u < 0.5 on x >= 0 vs mirrored)
+    nv = work.vertices[work.faces].mean(1)
+    assert np.isfinite(work.uv).all() and (nv[:, 0] > 0).any()
+    untextured = dataclasses.replace(scan, uv=None, texture=None)
+    assert _run(untextured, face_budget=5000).working.uv is None
+
+
+def test_save_load_round_trip(tmp_path):
+    scan = punch_hole(_sphere(), np.array([0.0, 0.0, 100.0]), 10.0)
+    out = _run(scan, face_budget=2000)
+    out.save(tmp_path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mesh.npz", "output.json", "working.npz"]
+    back = clean.Output.load(tmp_path)
+    for f in dataclasses.fields(out):
+        a, b = getattr(out, f.name), getattr(back, f.name)
+        if isinstance(a, clean.Mesh):
+            for g in dataclasses.fields(a):
+                x, y = getattr(a, g.name), getattr(b, g.name)
+                assert (x is None and y is None) or (np.array_equal(x, y) and x.dtype == y.dtype), g.name
+        else:
+            assert a == b, f.name
+    assert back.qa_line == out.qa_line
+
+
+@pytest.mark.parametrize(
+    "field, value",
+    [
+        ("enabled", False),
+        ("repair_non_manifold", False),
+        ("min_component_ratio", 0.01),
+        ("second_head_ratio", 0.8),
+        ("max_hole_m", 0.05),
+        ("face_budget", 100_000),
+    ],
+)
+def test_every_clean_field_enters_the_key(field, value):
+    assert clean.Config(**{field: value}).semantic_dict() != clean.Config().semantic_dict()
+
+
+def test_unique_rows_matches_numpy():
+    rng = np.random.default_rng(0)
+    a = rng.integers(0, 4, size=(500, 3)).astype(np.float64)
+    first, inv = mr.unique_rows(a)
+    assert np.array_equal(a[first][inv], a)
+    assert len(first) == len(np.unique(a, axis=0)) and (np.diff(first) > 0).all()
