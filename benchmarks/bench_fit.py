@@ -29,7 +29,7 @@ import trimesh  # noqa: E402
 
 from headprep.artifacts import load_npz  # noqa: E402
 from headprep.flame.standin import make_standin  # noqa: E402
-from headprep.scan.load import Scan, load_scan  # noqa: E402
+from headprep.scan.load import Scan, read_scan  # noqa: E402
 from headprep.stages import fit_flame as ff  # noqa: E402
 
 
@@ -58,7 +58,7 @@ def main() -> None:
     gt_path = sorted((out / "ground_truth").glob("*.npz"))[0]
     sid = gt_path.stem
     gt = load_npz(gt_path)
-    base = load_scan(out / "scans" / sid / f"{sid}.obj", scan_id=sid, unit="mm")
+    base = read_scan(out / "scans" / sid / f"{sid}.obj", scan_id=sid, unit="mm")
     flame = make_standin(int(gt["standin_seed"]))
     rng = np.random.default_rng(0)
     lm = SimpleNamespace(

@@ -25,19 +25,19 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from headprep.flame.toy import random_flame_model
 from headprep.infer.animate import animate_meshes
 from headprep.infer.avatars import load_model, training_avatar
 from headprep.infer.fit_scan import FitSettings, fit_codes
 from headprep.infer.generate import GenerateSettings, write_avatar
 from headprep.infer.meshes import canonical_avatar, pose_avatar, render_views
 from headprep.model.canonical_mesh import extract_canonical
+from headprep.model.config import MeshConfig
 from headprep.train.data_sources import build_dataset
 from headprep.train.precompute import compute_correspondences
 from headprep.train.run_config import load_train_config
 from headprep.train.stage1 import train_stage1
 from headprep.train.stage2 import train_stage2
-from headprep.train.stage2_config import MeshConfig
-from headprep.train.synthetic import random_flame_model
 
 TINY = Path(__file__).resolve().parents[1] / "pipelines" / "train_tiny.toml"
 

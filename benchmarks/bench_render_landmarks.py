@@ -30,7 +30,7 @@ import numpy as np  # noqa: E402
 
 from headprep.demo.synthetic_head import astronaut_head  # noqa: E402
 from headprep.imaging import backends as rb  # noqa: E402
-from headprep.scan.load import load_scan  # noqa: E402
+from headprep.scan.load import read_scan  # noqa: E402
 from headprep.stages import landmarks, render  # noqa: E402
 
 JAMES = Path(__file__).resolve().parents[1] / ".testdata" / "menpo3d" / "james.obj"
@@ -79,7 +79,7 @@ def main() -> None:
     print(pin_one_core())
     scans = [(f"synthetic {n // 1000}k", astronaut_head(n)[0]) for n in args.faces]
     if JAMES.is_file():
-        scans.append(("james (real)", load_scan(JAMES, scan_id="james", unit="mm", up="+y", forward="+z")))
+        scans.append(("james (real)", read_scan(JAMES, scan_id="james", unit="mm", up="+y", forward="+z")))
     backends = [b for b in args.backends if b != "pyrender" or rb.gl_available()]
     print("seconds per scan, wall (CPU time of the process); the machine may be shared, CPU time is the")
     print("better single-core figure under contention")

@@ -38,11 +38,13 @@ import time
 
 import torch
 
+from headprep.flame.standin import make_standin
+from headprep.flame.toy import random_flame_model
 from headprep.model.ganhead import GANHead, count_parameters
 from headprep.train.dataset import Stage1Dataset, StepSampler, collate
+from headprep.train.loop import lr_at, make_optimizer
 from headprep.train.run_config import Stage1RunConfig
-from headprep.train.stage1 import lr_at
-from headprep.train.synthetic import default_flame_model, random_flame_model, synthetic_scans
+from headprep.train.synthetic import synthetic_scans
 
 
 def peak_rss_mib() -> float:
@@ -75,7 +77,7 @@ def train_steps(
         torch.cuda.reset_peak_memory_stats(device)
     torch.manual_seed(tc.seed)
     model = GANHead(cfg.model, flame, len(ds), tc).to(device)
-    opt = torch.optim.Adam(model.parameters(), lr=tc.lr, betas=tuple(tc.adam_betas))
+    opt = make_optimizer(tc, model.parameters())
     sampler = StepSampler(len(ds), tc.batch_size, tc.passes_per_epoch, tc.seed, 0, steps + 1)
     times, terms = [], []
     for step in range(steps + 1):
@@ -206,7 +208,7 @@ def main() -> int:
         return 0
     use_cuda = args.device == "cuda" or (args.device == "auto" and torch.cuda.is_available())
     device = torch.device("cuda" if use_cuda else "cpu")
-    flame = default_flame_model(0) if args.flame == "standin" else random_flame_model(0)
+    flame = make_standin(0) if args.flame == "standin" else random_flame_model(0)
     print(
         f"torch {torch.__version__}, {torch.get_num_threads()} thread(s), FLAME model {flame.name} "
         f"({flame.n_vertices} vertices), device {device}; peak RSS before training {peak_rss_mib():.0f} MiB"

@@ -230,7 +230,7 @@ def install(probe: Probe) -> None:
     from headprep.imaging import face2d
     from headprep.imaging import qa as qa_images
     from headprep.pipeline import runner
-    from headprep.stages import fit_flame, landmarks, render, sample, skin_targets
+    from headprep.stages import fit_flame, landmarks, output_io, render, sample, skin_targets
 
     P = probe.wrap
     # ---- primitives (models are loaded here, outside the timers: see startup costs)
@@ -310,9 +310,9 @@ def install(probe: Probe) -> None:
     runner.get_spec = get_spec
     for mod in (render, landmarks, fit_flame, sample, skin_targets):
         out = mod.Output
-        out.load = classmethod(P("part", f"load {mod.SPEC.name} output", out.load.__func__))
+        out.load = classmethod(P("part", f"load {out.STAGE} output", out.load.__func__))
         out.save = P("part", "Output.save (all files)", out.save)
-        mod.save_npz = P("part", "npz write", mod.save_npz)
+    output_io.save_npz = P("part", "npz write", output_io.save_npz)
     # QA images: building them (inside run() or save()) and PNG encode / decode
     render.contact_sheet = P("part", "QA image build", render.contact_sheet)
     render.write_png = P("part", "QA PNG encode + write", render.write_png)

@@ -102,13 +102,19 @@ def write_image_stack(dir: str | Path, stem: str, images: np.ndarray) -> str:
     a = np.ascontiguousarray(images, dtype=np.uint8)
     v, h, w, c = a.shape
     flat = Image.fromarray(a.reshape(v * h, w, c))
-    if v * h <= 16383 and w <= 16383:
-        name = f"{stem}.webp"
+    name = image_stack_file(stem, a.shape)
+    if name.endswith(".webp"):
         flat.save(Path(dir) / name, format="WEBP", lossless=True, method=0, quality=50)
     else:
-        name = f"{stem}.png"
         flat.save(Path(dir) / name, format="PNG", compress_level=1)
     return name
+
+
+def image_stack_file(stem: str, shape: tuple[int, ...]) -> str:
+    """The file :func:`write_image_stack` writes a (V, H, W, 3) stack to: ``<stem>.webp``, or
+    ``<stem>.png`` past WebP's 16383 px limit."""
+    v, h, w = shape[:3]
+    return f"{stem}.webp" if v * h <= 16383 and w <= 16383 else f"{stem}.png"
 
 
 def read_image_stack(dir: str | Path, stem: str, n: int) -> np.ndarray:

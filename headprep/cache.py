@@ -273,9 +273,10 @@ class Cache:
     def read_meta(self, entry: Entry) -> dict:
         return read_json(entry.path / META)
 
-    def latest(self, stage: str, scan_id: str) -> Entry | None:
-        """The most recently committed verified artifact of a stage for a scan (any key);
-        bad entries met on the way (newest first) are moved aside."""
+    def latest(self, stage: str, scan_id: str, where: Callable[[dict], bool] | None = None) -> Entry | None:
+        """The most recently committed verified artifact of a stage for a scan (any key; with
+        ``where``, the newest whose ``meta.json`` it accepts); bad entries met on the way
+        (newest first) are moved aside."""
         d = self.scan_dir(stage, scan_id)
         if not d.is_dir():
             return None
@@ -291,9 +292,11 @@ class Cache:
         for _, _, sub in sorted(candidates, reverse=True):
             reason, meta = _check(sub, stage, scan_id, None)
             if reason is None:
-                return Entry(stage, scan_id, meta["key"], sub)
+                if where is None or where(meta):
+                    return Entry(stage, scan_id, meta["key"], sub)
+                continue
             if not self.move_aside(sub, stage, scan_id, reason):
-                return self.latest(stage, scan_id)
+                return self.latest(stage, scan_id, where)
         return None
 
     def write(

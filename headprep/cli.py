@@ -10,6 +10,7 @@ from typing import Annotated
 import typer
 
 from headprep.errors import HeadprepError
+from headprep.stages import STAGES
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, rich_markup_mode="rich",
                   help="Raw textured head scans -> FLAME fits -> GANHead training data -> a trained model.")
@@ -153,15 +154,8 @@ def _stage_command(stage: str, doc: str):
     return command
 
 
-for _name, _doc in [
-    ("clean", "Repair each scan (pymeshlab); a decimated working copy above clean.face_budget."),
-    ("render", "Render each scan: RGB (lit, unlit), depth, mask per view (normals, face ids: render.keep)."),
-    ("landmarks", "dlib 68 landmarks on every view, lifted to exact 3D surface points and fused."),
-    ("fit-flame", "Similarity alignment, then the FLAME shape 100 / expression 50 / pose 15 fit."),
-    ("sample", "Occupancy, surface colour/normal samples and 9 training views (training frame)."),
-    ("skin-targets", "Nearest fitted-FLAME surface point of every sample (skinning targets)."),
-]:
-    app.command(_name)(_stage_command(_name, _doc))
+for _stage in STAGES:  # one command per registered stage (headprep.stages: no stage is imported)
+    app.command(_stage.name)(_stage_command(_stage.name, _stage.help))
 
 
 # fmt: off
@@ -267,9 +261,9 @@ def generate_cli(checkpoint: CkptOpt, out: Annotated[Path, typer.Option("--out",
     """Sample new heads (or interpolate two training scans): canonical mesh PLY (colours, normals) + turntable PNGs."""
     from headprep.infer.avatars import load_model
     from headprep.infer.generate import GenerateSettings, generate
+    from headprep.model.config import MeshConfig
     from headprep.pipeline.console import CONSOLE
     from headprep.scan.pathcheck import check_out
-    from headprep.train.stage2_config import MeshConfig
     _setup_logging(verbose)
     try:
         check_out(out)
@@ -298,8 +292,8 @@ def animate_cli(checkpoint: CkptOpt, out: Annotated[Path, typer.Option("--out", 
     """Deform an avatar to FLAME pose / expression parameters: one PLY + PNG per frame."""
     from headprep.infer.animate import animate, cli_frame, load_sequence
     from headprep.infer.avatars import Avatar, load_model, training_avatar
+    from headprep.model.config import MeshConfig
     from headprep.pipeline.console import CONSOLE
-    from headprep.train.stage2_config import MeshConfig
     _setup_logging(verbose)
     if (avatar is None) == (scan is None):
         _fail(HeadprepError("E902", "give exactly one of --avatar FILE and --scan ID", "e.g. --avatar generated/sample_000/avatar.npz"), 2)
@@ -332,8 +326,8 @@ def fit_scan_cli(checkpoint: CkptOpt, scan: Annotated[list[str] | None, typer.Op
     """Fit the model's shape / detail / colour codes to unseen scans (their cached sample + fit-flame outputs)."""
     from headprep.infer.avatars import load_model
     from headprep.infer.fit_scan import FitSettings, fit_scan, load_scan, scan_ids_of
+    from headprep.model.config import MeshConfig
     from headprep.pipeline.console import CONSOLE
-    from headprep.train.stage2_config import MeshConfig
     _setup_logging(verbose)
     try:
         from headprep.scan.pathcheck import check_out

@@ -4,8 +4,8 @@
 import pytest
 import torch
 
+from headprep.flame.toy import random_flame_model
 from headprep.model.flame6 import Flame6
-from headprep.train.synthetic import random_flame_model
 
 
 @pytest.fixture(scope="session")

@@ -12,11 +12,11 @@ from pathlib import Path
 
 import pytest
 
+from headprep.flame.toy import random_flame_model
 from headprep.train.data_sources import build_dataset
 from headprep.train.run_config import Stage1RunConfig, load_train_config
 from headprep.train.stage1 import train_stage1
 from headprep.train.stage2 import train_stage2
-from headprep.train.synthetic import random_flame_model
 
 PIPELINES = Path(__file__).resolve().parents[1] / "pipelines"
 STAGE1_STEPS = 50

@@ -20,7 +20,7 @@ metres / radians), ``flame_vertices`` (V, 3) and ``landmarks3d`` (68, 3) in the 
 (mm, noise-free), ``T_flame_to_scan`` (4, 4) and ``standin_seed`` (int).
 
 Every file is a function of (seed, standin_seed, n_scans) only: the same arguments give
-byte-identical files. Errors: E690 dlib model missing, E691 no face on the astronaut photo.
+byte-identical files. Errors: E619 dlib model missing, E691 no face on the astronaut photo.
 """
 
 from __future__ import annotations
@@ -37,16 +37,15 @@ from PIL import Image
 from headprep.artifacts import save_npz
 from headprep.demo.calibrate import calibrate_landmark_uv
 from headprep.demo.parts import hair_cap, head_part, hole_centres, mouth_sac, punch_holes, seam_sources, torso
+from headprep.demo.posing import N_BETAS, N_EXPR, pose_standin
 from headprep.demo.texture import build_atlas
-from headprep.flame.model import FlameModel, FlameParams
+from headprep.flame.model import FlameModel
 from headprep.flame.standin import make_standin
 from headprep.scan.load import file_sha256
 from headprep.scan.manifest import ScanRow, write_manifest
 
 LOG = logging.getLogger("headprep")
 
-N_BETAS = 100
-N_EXPR = 50
 NOISE_MM = 0.2  # per-vertex Gaussian noise (sigma, each axis)
 OFFSET_MM = 30.0  # sigma of the per-scan offset of the scan frame
 N_HOLES = 5  # small holes per scan (head, neck, ears, scalp and hair)
@@ -73,22 +72,6 @@ def sample_params(rng: np.random.Generator) -> dict[str, np.ndarray]:
         "reye_pose": eye + rng.normal(0.0, 0.01, 3) * np.array([1.0, 1.0, 0.0]),
         "transl": rng.normal(0.0, 0.005, 3),
     }
-
-
-def pose_standin(
-    model: FlameModel, params: dict[str, np.ndarray], layer: torch.nn.Module | None = None
-) -> dict[str, np.ndarray]:
-    """FLAME forward pass in float64: ``vertices`` (V, 3) m, ``landmarks`` (68, 3) m,
-    ``A`` (5, 4, 4) posed joint transforms (translation in m, ``transl`` included).
-
-    ``layer`` is ``model.layer(100, 50)`` when given (saves rebuilding it per scan)."""
-    layer = layer if layer is not None else model.layer(n_shape=N_BETAS, n_expr=N_EXPR)
-    p = FlameParams.from_numpy({k: np.asarray(v)[None] for k, v in params.items()})
-    with torch.no_grad():
-        out = layer(p)
-    A = out["A"][0].numpy().copy()
-    A[:, :3, 3] += params["transl"]
-    return {"vertices": out["vertices"][0].numpy(), "landmarks": out["landmarks"][0].numpy(), "A": A}
 
 
 def _mm(A: np.ndarray) -> np.ndarray:

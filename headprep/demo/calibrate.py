@@ -18,6 +18,10 @@ from functools import lru_cache
 
 import numpy as np
 
+from headprep.demo.posing import N_BETAS, N_EXPR, pose_standin
+from headprep.demo.texture import build_atlas, head_uv_to_atlas
+from headprep.flame.standin import cylindrical_uv, make_standin
+
 LOG = logging.getLogger("headprep")
 INNER = np.arange(17, 68)  # the contour (0-16) follows the silhouette: not calibrated
 
@@ -54,11 +58,6 @@ def _uv_jacobians(model, head_uv, rend, scale_m: float = 1.0) -> np.ndarray:
 
 @lru_cache(maxsize=4)
 def _calibrated(standin_seed: int, iterations: int, damping: float) -> bytes:
-    from headprep.demo.build import N_BETAS, N_EXPR, pose_standin
-    from headprep.demo.parts import cylindrical_uv
-    from headprep.demo.texture import build_atlas, head_uv_to_atlas
-    from headprep.flame.standin import make_standin
-
     model = make_standin(standin_seed)
     head_uv = cylindrical_uv(model.v_template)
     lmk_uv = np.einsum("lk,lkd->ld", model.lmk_bary, head_uv[model.faces[model.lmk_faces]])

@@ -14,6 +14,7 @@ from headprep.flame.model import FlameModel
 from headprep.flame.standin import cylindrical_uv
 from headprep.flame.standin_rig import hair_height
 from headprep.flame.standin_template import MOUTH_Y, smoothstep
+from headprep.geometry.mesh_sampling import vertex_normals
 
 HAIR_THICKNESS_MM = 10.0  # offset range of the hair shell over the skin
 HAIR_SINK_MM = 1.5  # the shell's edge lies this far under the skin (hidden)
@@ -23,11 +24,6 @@ MOUTH_SAC_CENTRE_MM = (0.0, MOUTH_Y - 1.0, 25.0)
 MOUTH_SAC_RADII_MM = (34.0, 15.0, 16.0)
 TORSO_CENTRE_MM = (0.0, -265.0, -75.0)
 TORSO_RADII_MM = (190.0, 80.0, 110.0)
-
-
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    mesh = trimesh.Trimesh(vertices, faces, process=False)
-    return np.array(mesh.vertex_normals, dtype=np.float64)
 
 
 def head_part(model: FlameModel, verts_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -80,7 +76,7 @@ def hair_cap(model: FlameModel, verts_mm: np.ndarray) -> tuple[np.ndarray, np.nd
     remap = np.full(model.n_vertices, -1, dtype=np.int64)
     remap[used] = np.arange(len(used))
     offset = HAIR_THICKNESS_MM * smoothstep((s[used] + HAIR_MARGIN_MM) / HAIR_TAPER_MM) - HAIR_SINK_MM
-    normals = vertex_normals(verts_mm, model.faces)[used]
+    normals = vertex_normals(verts_mm, model.faces, "angle")[used]
     v = verts_mm[used] + offset[:, None] * normals
     cyl = cylindrical_uv(model.v_template[used])
     return v, remap[faces], patch_uv("hair", cyl)

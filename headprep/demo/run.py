@@ -16,12 +16,13 @@ from headprep.cache import Cache
 from headprep.geometry.frames import apply
 from headprep.pipeline.config import load_config
 from headprep.pipeline.executors import make_executor
-from headprep.pipeline.runner import run_pipeline, select_rows, stage_keys
+from headprep.pipeline.outputs import config_keys, find_outputs, load_outputs
+from headprep.pipeline.runner import run_pipeline, select_rows
 from headprep.report.text import print_summary
 from headprep.scan.manifest import read_manifest
-from headprep.stages import built_stages, get_spec
+from headprep.stages import built_stages
 
-PRESET = Path(__file__).resolve().parent.parent / "pipelines" / "demo.toml"
+PRESET = Path(__file__).resolve().parents[2] / "pipelines" / "demo.toml"
 
 
 def run_demo(
@@ -72,7 +73,7 @@ def run_demo(
     (out / "report.txt").write_text(_errors_text(errors))
     code = 0 if all(s.ok for s in summaries) else 1
     if model and "skin-targets" in stages:
-        code = max(code, run_model_demo(out, console, train_steps, stage2_steps, resolution, fit_steps))
+        code = max(code, run_model_demo(out, console, (train_steps, stage2_steps), resolution, fit_steps))
     return code
 
 
@@ -109,13 +110,14 @@ def _newest_run(runs: Path, before: set[Path]) -> Path | None:
 def run_model_demo(
     out: Path,
     console: Console,
-    train_steps: int,
-    stage2_steps: int,
+    steps: tuple[int, int],
     resolution: int = 256,
     fit_steps: int = 300,
 ) -> int:
-    """The GANHead half of the demo, through the same commands a user runs."""
-    root = Path(__file__).resolve().parent.parent
+    """The GANHead half of the demo, through the same commands a user runs; ``steps``: the
+    training steps of stage 1 and of stage 2."""
+    train_steps, stage2_steps = steps
+    root = Path(__file__).resolve().parents[2]
     tiny = str(root / "pipelines" / "train_tiny.toml")
     runs = out / "runs"
     runs.mkdir(exist_ok=True)
@@ -189,13 +191,9 @@ def measure(cfg, manifest, cache_root: Path, rows, truth_dir: Path, stages: list
     out: dict[str, dict] = {}
     for row in rows:
         gt = dict(np.load(truth_dir / f"{row.scan_id}.npz"))
-        keys = stage_keys(stages[-1], row, cfg, manifest.root) if stages else {}
+        entries = find_outputs(cache, row.scan_id, stages, config_keys(row, stages, cfg, manifest.root))
+        loaded = load_outputs({s: e for s, e in entries.items() if e is not None})
         res = {}
-        loaded = {}
-        for s in stages:
-            entry = cache.lookup(s, row.scan_id, keys[s])
-            if entry is not None:
-                loaded[s] = get_spec(s).output_cls.load(entry.path)
         if "landmarks" in loaded:
             res.update(landmark_errors(loaded["landmarks"].lmk3d, gt["landmarks3d"]))
         if "fit-flame" in loaded:

@@ -10,20 +10,20 @@ Atlas layout (``ATLAS_W`` x ``ATLAS_H`` pixels, row 0 at the top, UV v up): the 
 square occupies the top ``HEAD_H`` rows; the bottom ``STRIP_H`` rows hold three patches,
 hair, clothing and mouth interior, left to right.
 
-Errors: E690 the dlib 68-point model is not installed; E691 dlib finds no face on the photo.
+dlib goes through :mod:`headprep.imaging.face2d` (E619 when its 68-point model is not
+installed). Errors: E691 dlib finds no face on the photo.
 """
 
 from __future__ import annotations
 
-import importlib.util
 import logging
 from functools import lru_cache
-from pathlib import Path
 
 import numpy as np
 from scipy.ndimage import gaussian_filter
 
 from headprep.errors import StageError
+from headprep.imaging.face2d import detect, landmarks68
 
 LOG = logging.getLogger("headprep")
 
@@ -37,65 +37,21 @@ CLOTH_RGB = (38, 52, 88)
 MOUTH_RGB = (96, 28, 34)
 
 
-def predictor_path() -> Path:
-    """The dlib 68-point model shipped by ``face_recognition_models``."""
-    spec = importlib.util.find_spec("face_recognition_models")
-    if spec is None or not spec.submodule_search_locations:
-        raise StageError(
-            "E690",
-            "demo: the dlib 68-point model (face_recognition_models) is not installed",
-            "pip install face-recognition-models==0.3.0",
-        )
-    return Path(spec.submodule_search_locations[0]) / "models" / "shape_predictor_68_face_landmarks.dat"
-
-
-@lru_cache(maxsize=1)
-def _dlib_models():
-    import dlib
-
-    return dlib.get_frontal_face_detector(), dlib.shape_predictor(str(predictor_path()))
-
-
-def detect_68(image: np.ndarray, upsample: int = 1) -> tuple[np.ndarray | None, np.ndarray]:
-    """dlib landmarks of the top-scoring face and all box scores (sorted, best first).
-
-    Args:
-        image: (H, W, 3) uint8 RGB.
-        upsample: dlib's pyramid upsampling.
-
-    Returns:
-        ((68, 2) pixel (x, y) or None when no face, scores (n,)).
-    """
-    import dlib
-
-    detector, predictor = _dlib_models()
-    img = np.ascontiguousarray(image)
-    boxes, scores, _ = detector.run(img, upsample, 0.0)
-    if len(boxes) == 0:
-        return None, np.zeros(0)
-    best = int(np.argmax(scores))
-    shape = predictor(
-        img, dlib.rectangle(boxes[best].left(), boxes[best].top(), boxes[best].right(), boxes[best].bottom())
-    )
-    pts = np.array([[shape.part(i).x, shape.part(i).y] for i in range(68)], dtype=np.float64)
-    return pts, np.sort(np.asarray(scores, dtype=np.float64))[::-1]
-
-
 @lru_cache(maxsize=1)
 def astronaut_landmarks() -> tuple[np.ndarray, np.ndarray]:
     """The astronaut photo (512, 512, 3) uint8 and its dlib 68 points (68, 2) (x, y) pixels."""
     from skimage import data
 
     photo = np.ascontiguousarray(data.astronaut())
-    pts, scores = detect_68(photo)
-    if pts is None:
+    found = detect(photo)  # the top-scoring box (a second, weak one sits on the mission patch)
+    if found is None:
         raise StageError(
             "E691",
             "demo: dlib found no face in skimage.data.astronaut()",
             "check the dlib / face_recognition_models installation",
         )
-    LOG.debug("astronaut face score %.2f", scores[0])
-    return photo, pts
+    LOG.debug("astronaut face score %.2f", found.score)
+    return photo, landmarks68(photo, found.box, subpixel=1)
 
 
 def _skin_tone(photo: np.ndarray, pts: np.ndarray) -> np.ndarray:

@@ -35,27 +35,11 @@ similarity residual); :func:`is_imported` reads it. "imported" is not put into `
 any flag marks a fit as a problem (status, report, ``export ganhead``), and an imported fit
 is not one.
 
-**Keys and how the downstream stages find the entry.** An imported entry lives where
-fit-flame's do (``<cache>/fit-flame/<scan_id>/<key16>/``) under its own key,
-:func:`imported_key`: ``stage_key("fit-flame", IMPORT_VERSION, {source: "ganhead-pkl",
-scan_frame, the QA settings, seed}, {scan, pkl sha256, reference mesh sha256, FLAME})``.
-It depends on the pkl's bytes, not on the landmarks or on ``[fit_flame]``'s fitting
-settings, and never equals an own fit's key. Where a stage before fit-flame is *implicit*
-(``StageSpec.implicit``: a scan clean-up whose mesh the later stages read) its key is part
-of the import key too, since sample / skin-targets see it only through fit-flame's key.
+**Keys and how the downstream stages find the entry**: :mod:`headprep.pipeline.fit_import`
+(the runner uses them; this command writes the entries they find).
 
-The switch is the config section ``[fit_import]`` (:class:`headprep.pipeline.config.FitImportConfig`):
-with ``source = "imported"`` and ``dir`` the imported folder,
-:func:`headprep.pipeline.runner.stage_keys` gives fit-flame this key (so sample / skin-targets keys,
-their cache entries and training's dataset key follow it), and the runner never fits a
-scan under it: a scan not imported is E636. Why a config switch rather than, say, a
-pointer file in the cache: keys stay pure functions of the inputs and the config
-(``stage_keys`` sees no cache), a changed pkl changes every downstream key by itself, and
-one config file says which fits a run used. Why not a field of ``[fit_flame]``: every
-field there enters the own fits' key (a new one would re-key every cached fit), and it is
-the fitting algorithm's config.
-
-The conversion itself is :func:`headprep.fit.ganhead_params.fit_from_ganhead`.
+The conversion itself is :func:`headprep.fit.ganhead_params.fit_from_ganhead` (a
+:class:`~headprep.fit.result.FitResult`, stored through :func:`headprep.stages.fit_flame.output_of`).
 
 Error codes: E631 no pkl for a scan (or none in DIR for any manifest scan); E632 the pkl
 is refused or unreadable (restricted unpickler, :func:`headprep.fit.ganhead_params.load_ganhead_pkl`);
@@ -69,42 +53,21 @@ but the scan's pkl was not imported into this cache; E402 ``source = "imported"`
 from __future__ import annotations
 
 import logging
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from headprep.cache import Cache, Entry, file_sha256, stage_key
-from headprep.errors import CacheError, ConfigError, HeadprepError, StageError
+from headprep.cache import Cache
+from headprep.errors import HeadprepError, StageError
 from headprep.fit.ganhead_params import check_params, fit_from_ganhead
+from headprep.pipeline.fit_import import IMPORT_VERSION, SOURCE, memo_sha256, pkl_path, resolve_frame
+from headprep.stages.fit_flame import output_of
 
 LOG = logging.getLogger("headprep")
-IMPORT_VERSION = 1  # bump when the conversion or the QA changes
-SOURCE = "ganhead-pkl"
-MESH_SUFFIXES = (".obj", ".ply")  # a mesh beside the pkl, in this order
-QA_FIELDS = (  # fit_flame settings the import's QA uses (they enter the import key)
-    "n_samples",
-    "report_gate_mm",
-    "gate_mm",
-    "max_s2m_median_mm",
-    "max_s2m_p90_mm",
-    "max_abs_beta",
-    "max_abs_expr",
-    "max_pose_rad",
-    "min_face_coverage",
-)
 
 
 # ---------------------------------------------------------------------------- files
-
-
-def pkl_path(folder: Path, scan_id: str) -> Path | None:
-    """``folder/<id>_flame.pkl`` or ``folder/<id>/<id>_flame.pkl`` (first found), or None."""
-    for p in (Path(folder) / f"{scan_id}_flame.pkl", Path(folder) / scan_id / f"{scan_id}_flame.pkl"):
-        if p.is_file():
-            return p
-    return None
 
 
 def pkl_files(folder: Path) -> dict[str, Path]:
@@ -118,113 +81,10 @@ def pkl_files(folder: Path) -> dict[str, Path]:
     return out
 
 
-def resolve_frame(mode: str, pkl: Path, scan_id: str, scan_path: Path) -> tuple[str, Path | None]:
-    """(``"beside"`` / ``"manifest"``, the mesh the pkl describes when beside) for ``mode``."""
-    beside = next(
-        (pkl.parent / f"{scan_id}{s}" for s in MESH_SUFFIXES if (pkl.parent / f"{scan_id}{s}").is_file()),
-        None,
-    )
-    if beside is not None and os.path.samefile(beside, scan_path):
-        beside = None  # the pkl sits next to the manifest's own scan file
-    if mode == "manifest" or (mode == "auto" and beside is None):
-        return "manifest", None
-    if beside is None:
-        raise StageError(
-            "E635",
-            f"scan {scan_id!r}: fit_import.scan_frame = 'beside' but there is no {scan_id}.obj / .ply "
-            f"next to {pkl} (other than the manifest's own scan)",
-            "put the exported <id>.obj next to the pkl, or set fit_import.scan_frame = 'manifest'",
-        )
-    return "beside", beside
-
-
-_HASHES: dict[tuple[str, int, int], str] = {}
-
-
-def _sha256(path: Path) -> str:
-    """File sha256, memoised while the file's size and mtime are unchanged."""
-    st = path.stat()
-    k = (os.path.abspath(path), st.st_size, st.st_mtime_ns)
-    if k not in _HASHES:
-        if len(_HASHES) > 65536:
-            _HASHES.clear()
-        _HASHES[k] = file_sha256(path)
-    return _HASHES[k]
-
-
-# ---------------------------------------------------------------------------- keys
-
-
-def _folder(cfg) -> Path:
-    if not cfg.fit_import.dir:
-        raise ConfigError(
-            "E402",
-            "fit_import.source = 'imported' needs fit_import.dir (the folder of the <id>_flame.pkl files)",
-            "--set fit_import.dir=DIR (the folder given to 'headprep import ganhead-fits DIR')",
-        )
-    return Path(cfg.fit_import.dir)
-
-
-def imported_key(
-    row, cfg, root: Path, scan_info: dict, flame_inputs: dict, upstream: dict | None = None
-) -> str:
-    """The fit-flame key of a scan's imported pkl (module docstring); E631 / E635 / E402.
-    ``upstream``: keys of the implicit stages before fit-flame (clean, where it exists),
-    whose meshes the stages after fit-flame read."""
-    from headprep.scan.manifest import resolve_inside
-
-    folder = _folder(cfg)
-    pkl = pkl_path(folder, row.scan_id)
-    if pkl is None:
-        raise StageError(
-            "E631",
-            f"scan {row.scan_id!r}: no {row.scan_id}_flame.pkl in {folder} (nor in {folder / row.scan_id})",
-            "add it and run 'headprep import ganhead-fits', drop the scan from the manifest, or set "
-            "fit_import.source = 'fit'",
-        )
-    mesh = resolve_inside(root, row.mesh, row.scan_id)
-    mode, ref = resolve_frame(cfg.fit_import.scan_frame, pkl, row.scan_id, mesh)
-    config = {
-        "source": SOURCE,
-        "scan_frame": mode,
-        "qa": {k: _plain(getattr(cfg.fit_flame, k)) for k in QA_FIELDS},
-        "seed": {"base": cfg.run.seed, "per_scan": "content"},
-    }
-    inputs = {
-        "scan": scan_info,
-        "pkl": _sha256(pkl),
-        "reference_mesh": None if ref is None else _sha256(ref),
-        "flame": flame_inputs,
-    }
-    if upstream:
-        inputs["upstream"] = dict(upstream)
-    return stage_key("fit-flame", IMPORT_VERSION, config, inputs)
-
-
-def _plain(v):
-    return list(v) if isinstance(v, tuple) else v
-
-
 def with_import(cfg, folder: Path | str | None = None, source: str = "imported"):
     """``cfg`` with ``fit_import.source`` (and ``dir`` when given) replaced."""
     update = {"source": source} | ({} if folder is None else {"dir": str(folder)})
     return cfg.model_copy(update={"fit_import": cfg.fit_import.model_copy(update=update)})
-
-
-def require_imported(cache: Cache, row, key: str) -> Entry:
-    """The scan's imported entry under ``key`` (verified): E202 corrupt, E636 not imported."""
-    try:
-        return cache.require("fit-flame", row.scan_id, key)
-    except CacheError as exc:
-        if exc.code != "E201":
-            raise
-        raise StageError(
-            "E636",
-            f"scan {row.scan_id!r}: fit_import.source = 'imported' but its pkl is not imported into "
-            f"{cache.root} (fit-flame key {key[:16]}; a changed pkl, [fit_import] or FLAME needs a "
-            "new import)",
-            "run 'headprep import ganhead-fits DIR' with the same --manifest, --cache and --config",
-        ) from exc
 
 
 def is_imported(entry_path: Path) -> bool:
@@ -295,7 +155,7 @@ def import_ganhead_fits(cfg, manifest, cache_root: Path, rows, folder: Path, *, 
 def _import_one(cfg, manifest, cache: Cache, row, folder: Path, flame, force: bool) -> dict:
     from headprep.fit.ganhead_params import load_ganhead_pkl
     from headprep.pipeline.runner import _load_row, compute_platform, scan_hash, scan_seed, stage_keys
-    from headprep.scan.load import load_scan
+    from headprep.scan.load import read_scan
     from headprep.scan.manifest import resolve_inside
 
     sid = row.scan_id
@@ -311,9 +171,9 @@ def _import_one(cfg, manifest, cache: Cache, row, folder: Path, flame, force: bo
     scan = _load_row(row, manifest.root)
     ref = None
     if ref_path is not None:
-        ref = load_scan(ref_path, scan_id=sid, allowed_root=ref_path.parent)
+        ref = read_scan(ref_path, scan_id=sid, allowed_root=ref_path.parent)
     rng = scan_seed(cfg.run.seed, scan_hash(row, manifest.root), "fit-flame-import")
-    out, info = fit_from_ganhead(cfg, params, scan, flame, rng, ref, ref_path)
+    fit, info = fit_from_ganhead(cfg, params, scan, flame, rng, ref, ref_path)
     meta = {
         "inputs": {},
         "stage_version": IMPORT_VERSION,
@@ -323,13 +183,13 @@ def _import_one(cfg, manifest, cache: Cache, row, folder: Path, flame, force: bo
         "imported": {
             "source": SOURCE,
             "pkl": str(pkl.resolve()),
-            "pkl_sha256": _sha256(pkl),
+            "pkl_sha256": memo_sha256(pkl),
             "scan_frame": mode,
             "reference_mesh": None if ref_path is None else str(ref_path.resolve()),
             **info,
         },
     }
-    entry = cache.write("fit-flame", sid, key, out.save, meta, replace=force)
+    entry = cache.write("fit-flame", sid, key, output_of(fit).save, meta, replace=force)
     return {**record, "status": "imported", **_summary(entry.path)}
 
 

@@ -39,13 +39,13 @@ from pathlib import Path
 
 import numpy as np
 
-from headprep.cache import Cache, load_output
+from headprep.cache import Cache
 from headprep.errors import HeadprepError
 from headprep.geometry.frames import apply
-from headprep.pipeline.runner import _load_row, stage_keys
+from headprep.pipeline.outputs import config_keys, load_outputs, require_outputs
+from headprep.pipeline.runner import _load_row
 from headprep.scan.load import Scan
 from headprep.scan.manifest import scan_id_problem
-from headprep.stages import get_spec
 
 LOG = logging.getLogger("headprep")
 FLIP4 = np.diag([1.0, -1.0, -1.0, 1.0])  # FLAME frame <-> FaceVerse-style frame (an involution)
@@ -166,9 +166,9 @@ def export_ganhead(
     for row in ordered:
         try:
             check_scan_id(row.scan_id, "export")
-            keys = stage_keys("sample", row, cfg, manifest.root)
-            fit_entry = cache.require("fit-flame", row.scan_id, keys["fit-flame"])  # verified; E202 / E201
-            flags = entry_flags("fit-flame", fit_entry.path)
+            keys = config_keys(row, ("fit-flame", "sample"), cfg, manifest.root)
+            entries = require_outputs(cache, row.scan_id, ["fit-flame"], keys)  # verified; E202 / E201
+            flags = entry_flags("fit-flame", entries["fit-flame"].path)
             if flags and not include_flagged:
                 res.left_out.append(
                     {
@@ -179,9 +179,8 @@ def export_ganhead(
                     }  # fmt: skip
                 )
                 continue
-            outs = {"fit-flame": load_output(fit_entry, get_spec("fit-flame").output_cls)}
-            entry = cache.require("sample", row.scan_id, keys["sample"])
-            outs["sample"] = load_output(entry, get_spec("sample").output_cls)
+            entries |= require_outputs(cache, row.scan_id, ["sample"], keys)
+            outs = load_outputs(entries)
             scan = _load_row(row, manifest.root)
             scan2, fit2, sample2 = ganhead_oriented(scan, outs["fit-flame"], outs["sample"])
             listed = sorted(set(earlier) | set(res.done) | {row.scan_id})

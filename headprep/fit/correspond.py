@@ -17,6 +17,9 @@ import igl
 import numpy as np
 from scipy.spatial import cKDTree
 
+from headprep.geometry.closest import Closest
+from headprep.geometry.mesh_sampling import vertex_normals
+
 
 @dataclass(frozen=True)
 class FlameRegions:
@@ -131,7 +134,7 @@ def sample_scan(
     faces = faces[inside[faces].all(axis=1)]  # crop first: big scans are mostly hair and shoulders
     if len(faces) == 0:
         return ScanCloud(np.zeros((0, 3)), np.zeros((0, 3)), cKDTree(np.zeros((1, 3))))
-    vn = igl.per_vertex_normals(np.ascontiguousarray(v), np.ascontiguousarray(faces))
+    vn = vertex_normals(v, faces)
     tri = v[faces]  # (F, 3, 3)
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
     area = np.where(np.isfinite(area), area, 0.0)
@@ -154,21 +157,6 @@ def triangle_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-20)
 
 
-def vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
-    return igl.per_vertex_normals(np.ascontiguousarray(V), np.ascontiguousarray(F))
-
-
-@dataclass(frozen=True)
-class Closest:
-    """Closest points on a triangle mesh: ``dist`` (n,), ``face`` (n,), ``bary`` (n, 3),
-    ``point`` (n, 3)."""
-
-    dist: np.ndarray
-    face: np.ndarray
-    bary: np.ndarray
-    point: np.ndarray
-
-
 def closest_on_mesh(points: np.ndarray, V: np.ndarray, F: np.ndarray) -> Closest:
     """Exact closest points of ``points`` on the mesh (V, F) (libigl AABB tree)."""
     sq, fid, C = igl.point_mesh_squared_distance(
@@ -184,7 +172,7 @@ def closest_on_mesh(points: np.ndarray, V: np.ndarray, F: np.ndarray) -> Closest
     # The closest point lies on the triangle: clean rounding so the weights are convex.
     bary = np.clip(np.nan_to_num(bary, nan=1.0 / 3.0), 0.0, 1.0)
     bary /= np.maximum(bary.sum(axis=1, keepdims=True), 1e-20)
-    return Closest(np.sqrt(np.maximum(sq, 0.0)), fid, bary, C)
+    return Closest(face_id=fid, bary=bary, dist=np.sqrt(np.maximum(sq, 0.0)), points=C)
 
 
 def neck_plane(
@@ -228,16 +216,16 @@ def gate_s2m(
     FLAME face is excluded (eyeballs, neck boundary, scalp, inner lips), the sample lies
     outside the crop sphere, or below the neck boundary plane (shoulders).
     """
-    fn = face_normals[closest.face]
+    fn = face_normals[closest.face_id]
     cos = np.einsum("nd,nd->n", fn, cloud.normals)
     cos_lim = np.where(
-        regions.lips[closest.face],
+        regions.lips[closest.face_id],
         np.cos(np.radians(gate.lips_normal_deg)),
         np.cos(np.radians(gate.max_normal_deg)),
     )
     keep = closest.dist <= gate.distance
     keep &= cos >= cos_lim
-    keep &= ~regions.excluded[closest.face]
+    keep &= ~regions.excluded[closest.face_id]
     keep &= np.linalg.norm(cloud.points - gate.center, axis=1) <= gate.radius
     if plane is not None:
         keep &= (cloud.points - plane[0]) @ plane[1] >= gate.plane_margin

@@ -28,7 +28,7 @@ reference's way (raw numbers).
 Reading a pkl (:func:`load_ganhead_pkl`) goes through the project's restricted unpickler
 (:mod:`headprep.flame.safe_pickle`); a refused or unreadable file is E632.
 
-The other direction, a pkl -> a fit-flame Output (:func:`fit_from_ganhead`, for
+The other direction, a pkl -> a :class:`~headprep.fit.result.FitResult` (:func:`fit_from_ganhead`, for
 ``headprep import ganhead-fits``: :mod:`headprep.export.import_fits` says how the result is keyed
 and found), reads the relation the reference's way, on the raw numbers of the mesh the pkl
 describes: ``T_scan_to_flame = [D / scale | -(zc e_z + transl) / scale]`` with ``D = diag(1,
@@ -47,7 +47,8 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from headprep.errors import HeadprepError, StageError
-from headprep.flame.model import FlameModel, FlameParams
+from headprep.fit.result import FitErrors, FitResult
+from headprep.flame.model import POSE_NAMES, FlameModel, FlameParams
 
 FLIP_YZ = np.diag([1.0, -1.0, -1.0])
 
@@ -311,11 +312,10 @@ def quality_flags(cfg_fit, params: dict[str, np.ndarray], med: float, p90: float
 
 
 def fit_from_ganhead(cfg, params: dict, scan, flame, rng, ref=None, ref_path: Path | None = None):
-    """A fit-flame Output for ``scan`` from checked pkl ``params`` (``ref``: the mesh the pkl
-    describes when it is not ``scan``); returns (Output, info for meta.json). E634 / E635."""
-    from headprep.fit.pipeline import IMPLAUSIBLE
+    """The fit of ``scan`` that checked pkl ``params`` describe (``ref``: the mesh the pkl
+    describes when it is not ``scan``); returns (FitResult, info for meta.json). E634 / E635.
+    ``cfg``: the pipeline config (its ``fit_flame`` bounds and QA settings)."""
     from headprep.scan.units import nearest_unit
-    from headprep.stages.fit_flame import Output
 
     info: dict = {}
     if ref is None:
@@ -337,30 +337,28 @@ def fit_from_ganhead(cfg, params: dict, scan, flame, rng, ref=None, ref_path: Pa
         )
     flags = quality_flags(cfg.fit_flame, params, med, p90, coverage)
     scale = float(np.cbrt(np.linalg.det(T[:3, :3])))
-    pose = params["pose"].reshape(5, 3)
-    out = Output(
-        betas=params["betas"][:100].copy(),
-        expression=params["betas"][100:].copy(),
-        global_orient=pose[0].copy(),
-        neck_pose=pose[1].copy(),
-        jaw_pose=pose[2].copy(),
-        leye_pose=pose[3].copy(),
-        reye_pose=pose[4].copy(),
-        transl=np.zeros(3),
+    fit = FitResult(
+        params={
+            "betas": params["betas"][:100].copy(),
+            "expression": params["betas"][100:].copy(),
+            **{name: p.copy() for name, p in zip(POSE_NAMES, params["pose"].reshape(5, 3))},  # pkl order
+            "transl": np.zeros(3),
+        },
         scale=scale,
         T_scan_to_flame=T,
         vertices=verts,
         faces=faces,
-        lmk_residual_mm=np.full(68, np.nan),
-        lmk_rms_mm=float("nan"),
-        s2m_median_mm=med,
-        s2m_p90_mm=p90,
-        face_coverage=coverage,
+        errors=FitErrors(
+            lmk_residual_mm=np.full(68, np.nan),
+            lmk_rms_mm=float("nan"),
+            s2m_median_mm=med,
+            s2m_p90_mm=p90,
+            face_coverage=coverage,
+        ),
         iterations=(),
         unit_source="imported",
         flags=flags,
-        plausible=not any(f in IMPLAUSIBLE for f in flags),
         scan_unit=nearest_unit(scale) or "",
         m_per_unit=scale,
     )
-    return out, info
+    return fit, info

@@ -34,9 +34,9 @@ from headprep.fit.correspond import (
     neck_plane,
     pairs_m2s,
     triangle_normals,
-    vertex_normals,
 )
 from headprep.fit.flame_jac import FlameJacobian
+from headprep.geometry.mesh_sampling import vertex_normals
 
 LOG = logging.getLogger("headprep")
 
@@ -61,6 +61,8 @@ class StagePlan:
 
 @dataclass(frozen=True)
 class Weights:
+    """Term weights of the energy (module docstring) and the robust knee."""
+
     w_s2m: float
     w_m2s: float
     w_shape: float
@@ -72,9 +74,22 @@ class Weights:
     face_weight: float  # multiplier of s2m pairs on the FLAME 'face' region
     w_scale: float = 0.0  # prior on log_scale^2 (the free scale relative to its estimate)
 
+    @classmethod
+    def from_config(cls, cfg) -> Weights:
+        """From fit-flame's settings (same names; ``knee_mm`` in mm; no scale prior when
+        ``scale_mode = "estimate"``)."""
+        same = ("w_s2m", "w_m2s", "w_shape", "w_expr", "w_neck", "w_jaw", "w_eyes", "face_weight")
+        return cls(
+            **{name: getattr(cfg, name) for name in same},
+            knee=cfg.knee_mm / 1000.0,
+            w_scale=0.0 if cfg.scale_mode == "estimate" else cfg.w_scale,
+        )
+
 
 @dataclass(frozen=True)
 class SolverOptions:
+    """Levenberg-Marquardt settings and the scan-to-model gates kept fixed over the passes."""
+
     corr_every: int
     lm_lambda: float
     ftol: float
@@ -85,6 +100,30 @@ class SolverOptions:
     crop_center: np.ndarray
     crop_radius: float
     plane_margin: float
+
+    @classmethod
+    def from_config(cls, cfg, crop_center: np.ndarray) -> SolverOptions:
+        """From fit-flame's settings (same names; lengths in mm or m there, metres here) and
+        the centre of the crop sphere (FLAME frame)."""
+        same = ("corr_every", "lm_lambda", "ftol", "max_abs_param", "max_normal_deg", "lips_normal_deg")
+        return cls(
+            **{name: getattr(cfg, name) for name in same},
+            xtol=cfg.xtol_mm / 1000.0,
+            crop_center=crop_center,
+            crop_radius=cfg.crop_radius_m,
+            plane_margin=cfg.neck_plane_margin_m,
+        )
+
+    def gate(self, distance: float) -> S2MGate:
+        """The scan-to-model gate of a pass with this distance gate (metres)."""
+        return S2MGate(
+            distance=distance,
+            max_normal_deg=self.max_normal_deg,
+            lips_normal_deg=self.lips_normal_deg,
+            center=self.crop_center,
+            radius=self.crop_radius,
+            plane_margin=self.plane_margin,
+        )
 
 
 @dataclass
@@ -161,17 +200,9 @@ class Problem:
         fn = triangle_normals(verts, F)
         close = closest_on_mesh(self.cloud.points, verts, F)
         plane = neck_plane(verts, self.regions.neck_ring, self.opts.crop_center)
-        g = S2MGate(
-            gate,
-            self.opts.max_normal_deg,
-            self.opts.lips_normal_deg,
-            self.opts.crop_center,
-            self.opts.crop_radius,
-            self.opts.plane_margin,
-        )
-        keep = gate_s2m(self.cloud, close, fn, self.regions, plane, g)
+        keep = gate_s2m(self.cloud, close, fn, self.regions, plane, self.opts.gate(gate))
         idx = np.flatnonzero(keep)
-        face, bary, n = close.face[idx], close.bary[idx], fn[close.face[idx]]
+        face, bary, n = close.face_id[idx], close.bary[idx], fn[close.face_id[idx]]
         p = self.cloud.points[idx]
         m = pairs_m2s(
             self.cloud,

@@ -1,11 +1,14 @@
 """One scan through the fit: landmarks -> similarity -> staged LM -> errors, flags, QA.
 
-Called by :func:`headprep.stages.fit_flame.run`; see that module for the steps and codes.
+:func:`fit_flame_to_scan` returns a :class:`~headprep.fit.result.FitResult`; the ``fit-flame``
+stage (:mod:`headprep.stages.fit_flame`, which documents the steps and codes) stores it as its
+Output.
 """
 
 from __future__ import annotations
 
 import logging
+from dataclasses import fields, replace
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -13,7 +16,6 @@ from scipy.spatial import cKDTree
 from headprep.errors import StageError
 from headprep.fit.align import Similarity, robust_similarity
 from headprep.fit.correspond import (
-    S2MGate,
     ScanCloud,
     build_regions,
     closest_on_mesh,
@@ -22,27 +24,20 @@ from headprep.fit.correspond import (
     pairs_m2s,
     sample_scan,
     triangle_normals,
-    vertex_normals,
 )
 from headprep.fit.flame_jac import FlameJacobian
 from headprep.fit.optimize import Diverged, Problem, SolverOptions, StagePlan, Weights, solve
+from headprep.fit.qa import render_qa
+from headprep.fit.result import FitErrors, FitResult
+from headprep.flame.model import FlameParams
 from headprep.geometry.frames import apply
+from headprep.geometry.mesh_sampling import vertex_normals
 
 LOG = logging.getLogger("headprep")
 INNER = np.arange(17, 68)
 UNITS = {"m": 1.0, "dm": 0.1, "cm": 0.01, "mm": 0.001, "in": 0.0254}
 STAGES = ("rigid", "landmarks", "shape", "full")  # solver passes (Config tuples follow this order)
 QA_SAMPLES = 50000  # extra scan samples drawn for the QA picture only
-IMPLAUSIBLE = (
-    "lmk_rms_high",
-    "s2m_median_high",
-    "s2m_p90_high",
-    "betas_extreme",
-    "expression_extreme",
-    "pose_extreme",
-    "low_face_coverage",
-    "no_face_pairs",
-)
 
 
 def _choose_scale(cfg, s_est: float, scan) -> tuple[float, bool, str]:
@@ -118,11 +113,12 @@ def _align(
     return sim, used, conf, source, free
 
 
-def fit_scan(cfg, scan, lmk3d, valid, spread, flame, rng: np.random.Generator):
-    """Fit FLAME to ``scan`` given the lifted landmarks; returns the stage Output."""
-    from headprep.fit.qa import render_qa
-    from headprep.stages.fit_flame import Output
+def fit_flame_to_scan(cfg, scan, lmk3d, valid, spread, flame, rng: np.random.Generator) -> FitResult:
+    """Fit FLAME to ``scan`` given the lifted landmarks (68 points, validity, multi-view spread).
 
+    ``cfg``: the fit-flame settings (:class:`headprep.stages.fit_flame.Config`'s fields).
+    Raises StageError E621-E624 (see :mod:`headprep.stages.fit_flame`).
+    """
     sid = scan.scan_id
     verts_scan = np.asarray(scan.vertices, dtype=np.float64)
     n_bad = int((~np.isfinite(verts_scan)).any(axis=1).sum())
@@ -186,7 +182,7 @@ def fit_scan(cfg, scan, lmk3d, valid, spread, flame, rng: np.random.Generator):
             "is this a head scan, and do the landmarks sit on its face?",
         )
     cos = np.einsum(
-        "nd,nd->n", triangle_normals(flame.v_template, faces)[close.face[near]], cloud.normals[near]
+        "nd,nd->n", triangle_normals(flame.v_template, faces)[close.face_id[near]], cloud.normals[near]
     )
     flipped = bool(np.median(cos) < 0)
     if flipped:
@@ -197,7 +193,9 @@ def fit_scan(cfg, scan, lmk3d, valid, spread, flame, rng: np.random.Generator):
     rigid = ("global_orient", "transl") + free
     mid = rigid + ("betas", "expression", "neck_pose", "jaw_pose")
     plans = [
-        StagePlan(name, act, it, g / 1000.0, wl, ds, ps)
+        StagePlan(
+            name=name, active=act, iterations=it, gate=g / 1000.0, w_lmk=wl, data_scale=ds, prior_scale=ps
+        )
         for name, act, it, g, wl, ds, ps in zip(
             STAGES,
             (rigid, mid, mid, mid + ("leye_pose", "reye_pose")),
@@ -208,30 +206,8 @@ def fit_scan(cfg, scan, lmk3d, valid, spread, flame, rng: np.random.Generator):
             (1.0, cfg.lmk_prior_scale, 1.0, 1.0),
         )
     ]
-    weights = Weights(
-        cfg.w_s2m,
-        cfg.w_m2s,
-        cfg.w_shape,
-        cfg.w_expr,
-        cfg.w_neck,
-        cfg.w_jaw,
-        cfg.w_eyes,
-        cfg.knee_mm / 1000.0,
-        cfg.face_weight,
-        w_scale=0.0 if cfg.scale_mode == "estimate" else cfg.w_scale,
-    )
-    opts = SolverOptions(
-        cfg.corr_every,
-        cfg.lm_lambda,
-        cfg.ftol,
-        cfg.xtol_mm / 1000.0,
-        cfg.max_abs_param,
-        cfg.max_normal_deg,
-        cfg.lips_normal_deg,
-        center,
-        cfg.crop_radius_m,
-        cfg.neck_plane_margin_m,
-    )
+    weights = Weights.from_config(cfg)
+    opts = SolverOptions.from_config(cfg, crop_center=center)
     ids = np.flatnonzero(used)
     problem = Problem(
         fj, regions, cloud, (lmk_vid[ids], flame.lmk_bary[ids]), lmk_f[ids], lmk_w[ids], weights, opts
@@ -256,16 +232,10 @@ def fit_scan(cfg, scan, lmk3d, valid, spread, flame, rng: np.random.Generator):
     fin = ScanCloud(cloud.points * k, cloud.normals, cloud.tree)
     close = closest_on_mesh(fin.points, verts, faces)
     plane = neck_plane(verts, regions.neck_ring, center * k)
-    rep = S2MGate(
-        cfg.report_gate_mm / 1000.0,
-        cfg.max_normal_deg,
-        cfg.lips_normal_deg,
-        center * k,
-        cfg.crop_radius_m * k,
-        cfg.neck_plane_margin_m,
-    )
+    # the report gate: the fit's normal and plane gates, the crop sphere scaled with the fit
+    rep = replace(opts.gate(cfg.report_gate_mm / 1000.0), center=center * k, radius=cfg.crop_radius_m * k)
     kept = gate_s2m(fin, close, triangle_normals(verts, faces), regions, plane, rep)
-    on_face = kept & regions.face[close.face]
+    on_face = kept & regions.face[close.face_id]
     d_mm = close.dist * 1000.0
     if on_face.sum() >= 10:
         s2m_med, s2m_p90 = float(np.median(d_mm[on_face])), float(np.percentile(d_mm[on_face], 90))
@@ -319,28 +289,22 @@ def fit_scan(cfg, scan, lmk3d, valid, spread, flame, rng: np.random.Generator):
         s2m_p90,
         flags,
     )
-    return Output(
-        betas=L.get(x, "betas").copy(),
-        expression=L.get(x, "expression").copy(),
-        global_orient=L.get(x, "global_orient").copy(),
-        neck_pose=L.get(x, "neck_pose").copy(),
-        jaw_pose=L.get(x, "jaw_pose").copy(),
-        leye_pose=L.get(x, "leye_pose").copy(),
-        reye_pose=L.get(x, "reye_pose").copy(),
-        transl=L.get(x, "transl").copy(),
+    return FitResult(
+        params={f.name: L.get(x, f.name).copy() for f in fields(FlameParams)},
         scale=float(k / sim.s),
         T_scan_to_flame=T,
         vertices=verts,
         faces=faces,
-        lmk_residual_mm=res_mm,
-        lmk_rms_mm=lmk_rms,
-        s2m_median_mm=s2m_med,
-        s2m_p90_mm=s2m_p90,
-        face_coverage=float(coverage),
+        errors=FitErrors(
+            lmk_residual_mm=res_mm,
+            lmk_rms_mm=lmk_rms,
+            s2m_median_mm=s2m_med,
+            s2m_p90_mm=s2m_p90,
+            face_coverage=float(coverage),
+        ),
         iterations=tuple(int(i) for i in state.iterations),
         unit_source=unit_source,
         flags=tuple(flags),
-        plausible=not any(f in IMPLAUSIBLE for f in flags),
         qa_image=qa,
         scan_unit=scan.unit,
         m_per_unit=scan.unit_to_m,

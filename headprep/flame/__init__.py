@@ -1,5 +1,2 @@
-"""FLAME: model data, pure-torch LBS, the safe loader for the real files, the stand-in."""
-
-from headprep.flame.model import FLAME_PARENTS, FlameModel, FlameParams
-
-__all__ = ["FLAME_PARENTS", "FlameModel", "FlameParams"]
+"""FLAME: model data, pure-torch LBS, the safe loader for the real files, the stand-in, and the
+``[flame]`` config section (:mod:`headprep.flame.config`, importable without torch)."""

@@ -43,7 +43,8 @@ import numpy as np
 from headprep.artifacts import canonical_json, save_npz
 from headprep.errors import FlameFileError
 from headprep.flame.model import FLAME_PARENTS, FlameModel
-from headprep.flame.safe_pickle import load_pickle, loads_npy, malformed, restricted_loads, to_plain
+from headprep.flame.safe_pickle import load_pickle, loads_npy, restricted_loads, to_plain
+from headprep.flame.unpickler import malformed
 
 logger = logging.getLogger("headprep")
 

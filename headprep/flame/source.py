@@ -27,10 +27,10 @@ from __future__ import annotations
 import hashlib
 import os
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 from headprep.artifacts import canonical_json
 from headprep.errors import FlameFileError
+from headprep.flame.config import FlameConfig
 from headprep.flame.loader import (
     DIR_HINT,
     LOADER_VERSION,
@@ -40,9 +40,6 @@ from headprep.flame.loader import (
     missing_file_error,
 )
 from headprep.flame.model import FlameModel
-
-if TYPE_CHECKING:  # headprep.pipeline.config imports the stage modules, which may import this module
-    from headprep.pipeline.config import FlameConfig
 
 _STANDIN_MEMO: dict[int, FlameModel] = {}
 _FILES_MEMO: dict[tuple, FlameModel] = {}

@@ -18,10 +18,10 @@ get the same identity displacement, so the slit keeps its rest width under ident
 from __future__ import annotations
 
 import numpy as np
-import trimesh
 from scipy.special import sph_harm_y
 
 from headprep.flame.standin_template import CENTRE, EYE_CENTRES, TemplateMesh, features
+from headprep.geometry.mesh_sampling import vertex_normals
 
 N_IDENTITY = 300
 N_EXPRESSION = 100
@@ -42,8 +42,7 @@ def _gauss(p: np.ndarray, c, s) -> np.ndarray:
 def skin_normals(t: TemplateMesh) -> np.ndarray:
     """(n_skin, 3) unit vertex normals of the skin surface."""
     faces = t.faces[t.faces.max(axis=1) < t.n_skin]
-    mesh = trimesh.Trimesh(t.vertices[: t.n_skin], faces, process=False)
-    return np.array(mesh.vertex_normals, dtype=np.float64)
+    return vertex_normals(t.vertices[: t.n_skin], faces, "angle")
 
 
 def _eval_points(t: TemplateMesh) -> tuple[np.ndarray, np.ndarray]:

@@ -10,11 +10,11 @@ ids ``('storage', <torch.XStorage>, key, location, numel, view_metadata)``, the 
 storage keys) followed, per key, by an int64 element count and the raw little-endian data.
 
 This module parses that format itself: the inner pickles go through the same
-:class:`~headprep.flame.safe_pickle.RestrictedUnpickler` plus the storage-type names, so
+:class:`~headprep.flame.unpickler.AllowListUnpickler` plus the storage-type names, so
 torch's own unpickler is never handed a file. Tensors come back as numpy arrays.
 Strides and offsets are checked against the storage size before any view is made.
 
-Codes: E502 refused global (via safe_pickle), E503 malformed tensor data.
+Codes: E502 refused global (via :mod:`headprep.flame.unpickler`), E503 malformed tensor data.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from headprep.flame.safe_pickle import RestrictedUnpickler, malformed, refuse
+from headprep.flame.unpickler import AllowListUnpickler, malformed, refuse
 
 _LEGACY_MAGIC = 0x1950A86A20F9469CFC6C
 _LEGACY_PROTOCOL = 1001
@@ -96,7 +96,7 @@ class _LegacyUnpickler:
     def __init__(self, f: io.BytesIO, source: str, storages: dict, limit: int) -> None:
         outer = self
 
-        class _Inner(RestrictedUnpickler):
+        class _Inner(AllowListUnpickler):
             def find_class(self, module: str, name: str) -> Any:
                 if module == "torch" and name in STORAGE_DTYPES:
                     return StorageType(name)

@@ -22,6 +22,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy import ndimage
@@ -219,16 +220,15 @@ def extract_isosurface(
     origin: np.ndarray,
     side: float,
     resolution: int,
-    coarse: int = 32,
-    level: float = 0.0,
-    dilate: int = 1,
+    *,
     min_component: float = 0.0,
-    chunk: int = 65536,
     close: bool = True,
+    **grid_options: Any,
 ) -> tuple[np.ndarray, np.ndarray, GridResult]:
-    """:func:`multires_grid` + :func:`marching_cubes` (+ small-component removal)."""
-    grid = multires_grid(fn, origin, side, resolution, coarse, level, dilate, chunk)
-    verts, faces = marching_cubes(grid, level, close)
+    """:func:`multires_grid` (``grid_options``: its ``coarse``, ``level``, ``dilate``,
+    ``chunk``) + :func:`marching_cubes` at the same level (+ small-component removal)."""
+    grid = multires_grid(fn, origin, side, resolution, **grid_options)
+    verts, faces = marching_cubes(grid, grid_options.get("level", 0.0), close)
     if min_component > 0:
         verts, faces = keep_large_components(verts, faces, min_component)
     return verts, faces, grid

@@ -7,6 +7,8 @@ Every sampler takes a :class:`numpy.random.Generator`; nothing uses a global RNG
 
 from __future__ import annotations
 
+from typing import Literal
+
 import numpy as np
 
 
@@ -26,17 +28,28 @@ def face_areas_normals(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndar
     return 0.5 * dbl, normals
 
 
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(V, 3) area-weighted unit vertex normals (zero for unreferenced vertices)."""
-    cross = face_cross(vertices, faces)
-    n = np.zeros((len(vertices), 3))
-    flat = faces.ravel()
-    for d in range(3):
-        # each face adds its (area-weighted) normal to its three corners
-        n[:, d] = np.bincount(flat, weights=np.repeat(cross[:, d], 3), minlength=len(vertices))
-    length = np.linalg.norm(n, axis=1)
-    ok = length > 0
-    n[ok] /= length[ok, None]
+def vertex_normals(
+    vertices: np.ndarray, faces: np.ndarray, weighting: Literal["area", "angle"] = "area"
+) -> np.ndarray:
+    """(V, 3) unit vertex normals: the normals of the faces around a vertex, summed and normalised.
+
+    ``weighting="area"`` weights each face by its area (libigl's ``per_vertex_normals``;
+    zero for unreferenced vertices and for those of degenerate faces only); ``"angle"`` by
+    its corner angle at the vertex (trimesh's ``vertex_normals``: on meshes of uneven
+    triangles, such as the stand-in's skin, it does not lean towards the large ones).
+    """
+    if weighting == "angle":
+        import trimesh
+
+        return np.array(trimesh.Trimesh(vertices, faces, process=False).vertex_normals, dtype=np.float64)
+    import igl  # libigl: the area-weighted sum in compiled code
+
+    n = igl.per_vertex_normals(
+        np.ascontiguousarray(vertices, dtype=np.float64),
+        np.ascontiguousarray(faces, dtype=np.int64),
+        igl.PER_VERTEX_NORMALS_WEIGHTING_TYPE_AREA,
+    )
+    n[~np.isfinite(n).all(axis=1)] = 0.0  # unreferenced vertices (and ones of degenerate faces only)
     return n
 
 

@@ -41,7 +41,7 @@ from headprep.infer.meshes import (
     render_views,
     write_ply,
 )
-from headprep.train.stage2_config import MeshConfig
+from headprep.model.config import MeshConfig
 
 PARAM_SIZES = {"expression": 50, **{n: 3 for n in POSE_NAMES}}  # what a frame may set
 

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from headprep.artifacts import read_json, write_json
-from headprep.cache import META, Cache, Entry, check_entry, load_output
+from headprep.cache import META, Cache, Entry, load_output
 from headprep.errors import HeadprepError
 from headprep.geometry.frames import apply
 
@@ -75,27 +75,13 @@ def fit_distance(own, imported, face_vertices: np.ndarray | None = None) -> dict
     }
 
 
-def _newest(cache: Cache, scan_id: str, imported: bool) -> Entry | None:
-    """The scan's newest verified fit-flame entry that was (not) imported."""
-    d = cache.scan_dir("fit-flame", scan_id)
-    if not d.is_dir():
-        return None
-    subs = [p for p in d.iterdir() if p.is_dir() and not p.name.startswith(".") and (p / META).is_file()]
-    for p in sorted(subs, key=lambda p: (p / META).stat().st_mtime_ns, reverse=True):
-        if check_entry(p, "fit-flame", scan_id) is None:
-            meta = read_json(p / META)
-            if ("imported" in meta) == imported:
-                return Entry("fit-flame", scan_id, meta["key"], p)
-    return None
-
-
 def _entries(cfg, manifest, cache: Cache, row, latest: bool) -> tuple[Entry | None, Entry | None]:
     from headprep.export.import_fits import with_import
     from headprep.pipeline.runner import stage_keys
 
     root = manifest.root
     if latest:
-        own = _newest(cache, row.scan_id, imported=False)
+        own = cache.latest("fit-flame", row.scan_id, where=lambda meta: "imported" not in meta)
     else:
         key = stage_keys("fit-flame", row, with_import(cfg, source="fit"), root)["fit-flame"]
         own = cache.lookup("fit-flame", row.scan_id, key)
@@ -103,7 +89,7 @@ def _entries(cfg, manifest, cache: Cache, row, latest: bool) -> tuple[Entry | No
         key = stage_keys("fit-flame", row, with_import(cfg), root)["fit-flame"]
         imp = cache.lookup("fit-flame", row.scan_id, key)
     else:
-        imp = _newest(cache, row.scan_id, imported=True)
+        imp = cache.latest("fit-flame", row.scan_id, where=lambda meta: "imported" in meta)
     return own, imp
 
 

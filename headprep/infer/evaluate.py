@@ -94,11 +94,12 @@ from typing import Literal
 import numpy as np
 
 from headprep.artifacts import load_npz
-from headprep.cache import Cache, Entry
+from headprep.cache import Cache
 from headprep.errors import HeadprepError, StageError
 from headprep.geometry.frames import apply
 from headprep.geometry.mesh_sampling import bary_points, face_areas_normals, sample_area
 from headprep.infer import metrics as M
+from headprep.pipeline.outputs import config_keys, find_outputs, load_outputs
 
 LOG = logging.getLogger("headprep")
 METHOD_FLAME = "FLAME"
@@ -173,25 +174,6 @@ class EvalResult:
     skipped: list[dict] = field(default_factory=list)  # {scan_id, method, reason}
     notes: list[str] = field(default_factory=list)
     recon_dir: str | None = None  # where the model row's reconstructions came from
-
-
-# ---------------------------------------------------------------------------- cache lookups
-
-
-def latest_entry(cache: Cache, stage: str, scan_id: str) -> Entry | None:
-    """The most recently written committed output of a stage for a scan (any key), verified
-    (:meth:`Cache.latest`: corrupt entries are moved aside)."""
-    return cache.latest(stage, scan_id)
-
-
-def stage_entries(cfg, manifest, cache: Cache, row, stages, latest: bool = False) -> dict[str, Entry | None]:
-    """stage -> the scan's committed output (exact config keys, or the latest with ``latest``)."""
-    if latest:
-        return {s: latest_entry(cache, s, row.scan_id) for s in stages}
-    from headprep.pipeline.runner import stage_keys
-
-    keys = stage_keys(stages[-1], row, cfg, manifest.root)
-    return {s: cache.lookup(s, row.scan_id, keys[s]) for s in stages}
 
 
 # ---------------------------------------------------------------------------- point sets
@@ -375,8 +357,6 @@ def evaluate(
     Returns:
         :class:`EvalResult`. Raises E751 when no scan could be evaluated.
     """
-    from headprep.stages.fit_flame import Output as FitOutput
-    from headprep.stages.sample import Output as SampleOutput
 
     cache = Cache(cache_root)
     result = EvalResult(
@@ -393,8 +373,10 @@ def evaluate(
         )
     for row in rows:
         sid = row.scan_id
+        stages = ("fit-flame", "sample")
         try:
-            entries = stage_entries(cfg, manifest, cache, row, ["fit-flame", "sample"], settings.latest)
+            keys = None if settings.latest else config_keys(row, stages, cfg, manifest.root)
+            entries = find_outputs(cache, sid, stages, keys)
         except HeadprepError as exc:
             result.skipped.append({"scan_id": sid, "method": "*", "reason": str(exc)})
             continue
@@ -404,8 +386,8 @@ def evaluate(
                 {"scan_id": sid, "method": "*", "reason": f"no cached {', '.join(missing)} output"}
             )
             continue
-        fit = FitOutput.load(entries["fit-flame"].path)
-        sample = SampleOutput.load(entries["sample"].path)
+        outs = load_outputs(entries)
+        fit, sample = outs["fit-flame"], outs["sample"]
         recon = None
         if recon_dir is not None:
             recon = load_recon(recon_dir, sid, settings.n_points, scan_rng(settings.seed, sid, "recon"))

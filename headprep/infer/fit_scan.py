@@ -34,15 +34,15 @@ import torch
 import torch.nn.functional as F
 
 from headprep.artifacts import save_npz, write_json
-from headprep.errors import HeadprepError, StageError
+from headprep.errors import CacheError, HeadprepError, StageError
 from headprep.flame.model import FlameParams
 from headprep.imaging.qa import write_png
 from headprep.infer.avatars import Avatar, LoadedModel, code_tables
 from headprep.infer.meshes import FRAME, canonical_avatar, pose_avatar, render_views, write_ply
+from headprep.model.config import MeshConfig
 from headprep.model.ganhead import gather_candidates, select_candidates
 from headprep.model.ganhead_full import GANHeadFull
 from headprep.train.dataset import ScanTrainData
-from headprep.train.stage2_config import MeshConfig
 
 log = logging.getLogger("headprep")
 
@@ -208,40 +208,33 @@ def load_scan(
     """The scan's sample + fit-flame outputs as training data (exact keys given ``pipeline`` and ``manifest``;
     else the most recent outputs)."""
     from headprep.cache import Cache
-    from headprep.stages import fit_flame, sample
+    from headprep.pipeline.outputs import config_keys, load_outputs, outputs_key, require_outputs
     from headprep.train.data_sources import scan_from_outputs
 
     cache = Cache(cache_dir)
     stages = ("sample", "fit-flame")
     if pipeline is not None and manifest is not None:
         from headprep.pipeline.config import load_config
-        from headprep.pipeline.runner import stage_keys
         from headprep.scan.manifest import read_manifest
 
         m = read_manifest(manifest, root)
         rows = [r for r in m.rows if r.scan_id == scan_id]
         if not rows:
             raise StageError("E719", f"scan {scan_id!r} is not in manifest {manifest}", "check --scan")
-        keys = stage_keys("sample", rows[0], load_config(pipeline), m.root)
-        entries = {st: cache.require(st, scan_id, keys[st]) for st in stages}
+        entries = require_outputs(
+            cache, scan_id, stages, config_keys(rows[0], stages, load_config(pipeline), m.root)
+        )
     else:
-        entries = {st: cache.latest(st, scan_id) for st in stages}
-        missing = [st for st, e in entries.items() if e is None]
-        if missing:
+        try:
+            entries = require_outputs(cache, scan_id, stages)
+        except CacheError as exc:
             raise StageError(
-                "E719",
-                f"no {missing[0]!r} output for scan {scan_id!r} in {cache_dir}",
-                "run 'headprep run --until sample' on a manifest holding the scan",
-            )
-    key = ";".join(f"{st}:{e.key}" for st, e in entries.items())
+                "E719", exc.message, "run 'headprep run --until sample' on a manifest holding the scan"
+            ) from exc
     try:
+        outs = load_outputs(entries)
         return scan_from_outputs(
-            scan_id,
-            sample.Output.load(entries["sample"].path),
-            fit_flame.Output.load(entries["fit-flame"].path),
-            None,
-            flame,
-            key,
+            scan_id, outs["sample"], outs["fit-flame"], None, flame, outputs_key(entries)
         )
     except HeadprepError as exc:
         raise StageError("E719", f"scan {scan_id!r}: {exc.message}", exc.hint) from exc

@@ -23,7 +23,7 @@ from headprep.artifacts import write_json
 from headprep.imaging.qa import write_png
 from headprep.infer.avatars import Avatar, LoadedModel, interpolate, sample_avatars, training_avatar
 from headprep.infer.meshes import FRAME, canonical_avatar, render_views, write_ply
-from headprep.train.stage2_config import MeshConfig
+from headprep.model.config import MeshConfig
 
 log = logging.getLogger("headprep")
 

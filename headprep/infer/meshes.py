@@ -26,8 +26,8 @@ from headprep.geometry.mesh_sampling import vertex_normals
 from headprep.imaging.ortho import render_yaw_views, to_uint8
 from headprep.infer.avatars import Avatar, LoadedModel
 from headprep.model.canonical_mesh import CanonicalMesh, extract_canonical
+from headprep.model.config import MeshConfig
 from headprep.train.precompute import skin_vertices
-from headprep.train.stage2_config import MeshConfig
 
 GREY = 0.7  # colour of meshes from a model without a texture net
 FRAME = "training (FLAME6: 6 x FLAME metres, template z-range centred)"

@@ -14,8 +14,8 @@ import torch
 from torch import Tensor
 
 from headprep.geometry.isosurface import GridResult, cube_box, extract_isosurface
+from headprep.model.config import MeshConfig
 from headprep.model.ganhead import GANHead
-from headprep.train.stage2_config import MeshConfig
 
 
 @dataclass(frozen=True)

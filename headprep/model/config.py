@@ -1,19 +1,19 @@
-"""Model and stage-1 training settings (pydantic; defaults are the reference GANHead values).
+"""Network sizes of GANHead and the canonical-mesh extraction (pydantic; reference defaults).
 
 Sizes and constants come from reference/ganhead.md §2.6-2.8 and §2.11. ``ModelConfig.tiny()``
-and ``TrainConfig.tiny()`` are the small preset that trains on a CPU in minutes; the TOML
-presets ``pipelines/train_tiny.toml`` / ``pipelines/train_reference.toml`` are read by
-:func:`headprep.train.run_config.load_train_config`.
+is the small preset that trains on a CPU in minutes; the TOML presets
+``pipelines/train_tiny.toml`` / ``pipelines/train_reference.toml`` are read by
+:func:`headprep.train.run_config.load_train_config`. The loss settings are in
+:mod:`headprep.model.loss_config`; the training loop's in :mod:`headprep.train.loop_config`.
 """
 
 from typing import Literal
 
 from pydantic import Field
 
-from headprep.model.objective import STAGE1, STAGE1_SWITCHES, Objective, Stage1Switches, resolve
-from headprep.stages.base import StageConfig
+from headprep.config_base import StageConfig
 
-_NC = {"cache": False}  # not part of what the run computes (device, logging, workers)
+_NC = {"cache": False}  # not part of what the extraction computes (chunk sizes)
 
 
 class GeneratorConfig(StageConfig):
@@ -27,42 +27,50 @@ class GeneratorConfig(StageConfig):
     const_init_std: float = Field(0.002, description="std of the constant's random initialisation")
 
 
-class GeometryConfig(StageConfig):
-    """Occupancy MLP G (shape-neutral canonical point + sampled feature -> logit)."""
+class MLPConfig(StageConfig):
+    """Sizes and activations of an MLP (the defaults: those of C and D)."""
 
-    width: int = Field(256, description="hidden width")
+    width: int = Field(128, description="hidden width")
     depth: int = Field(4, description="hidden layers")
-    skip_in: tuple[int, ...] = Field((4,), description="linear layers that get the embedded input again")
-    multires: int = Field(4, description="positional-encoding frequencies (27-d input at 4)")
-    geometric_init: bool = Field(True, description="IDR geometric initialisation (a ball that is inside)")
-    init_bias: float = Field(1.0, description="last-layer bias of the geometric initialisation")
     weight_norm: bool = Field(True, description="weight-normalised linear layers")
     softplus_beta: float = Field(100.0, description="Softplus beta of the hidden activations")
 
 
-class SkinningConfig(StageConfig):
-    """Skinning / blend-basis net C (shape-neutral point -> 5 weights, 36x3 pose, 50x3 expr bases)."""
+class PointMLPConfig(MLPConfig):
+    """A point MLP with positional encoding and skips (:meth:`ImplicitMLP.from_config
+    <headprep.model.components.mlp.ImplicitMLP.from_config>`): G, N and T (defaults: N's and T's)."""
 
-    width: int = Field(128, description="hidden width")
+    width: int = Field(256, description="hidden width")
+    depth: int = Field(8, description="hidden layers")
+    skip_in: tuple[int, ...] = Field((4,), description="linear layers that get the embedded input again")
+    multires: int = Field(6, description="positional-encoding frequencies (39-d input at 6)")
+
+
+class GeometryConfig(PointMLPConfig):
+    """Occupancy MLP G (shape-neutral canonical point + sampled feature -> logit)."""
+
     depth: int = Field(4, description="hidden layers")
+    multires: int = Field(4, description="positional-encoding frequencies (27-d input at 4)")
+    geometric_init: bool = Field(True, description="IDR geometric initialisation (a ball that is inside)")
+    init_bias: float = Field(1.0, description="last-layer bias of the geometric initialisation")
+
+
+class SkinningConfig(MLPConfig):
+    """Skinning / blend-basis net C (shape-neutral point -> 5 weights, 36x3 pose, 50x3 expr bases;
+    ``weight_norm`` applies to the main MLP)."""
+
     n_bones: int = Field(5, description="FLAME joints")
     softmax_temperature: float = Field(20.0, description="weights = softmax(temperature * logits)")
     blend_head_layer: int = Field(3, description="hidden layer (1-based) that feeds the blend-basis head")
     n_pose_feature: int = Field(36, description="pose-corrective basis size (9 x 4 non-root joints)")
     n_expr: int = Field(50, description="expression basis size")
-    weight_norm: bool = Field(True, description="weight-normalised linear layers of the main MLP")
-    softplus_beta: float = Field(100.0, description="Softplus beta")
     zero_init_skinning: bool = Field(True, description="zero the logit layer: uniform weights at start")
 
 
-class ShapeRemovalConfig(StageConfig):
+class ShapeRemovalConfig(MLPConfig):
     """Shape-removing net D: x_neutral = x + D(x, betas)."""
 
-    width: int = Field(128, description="hidden width")
-    depth: int = Field(4, description="hidden layers")
     n_betas: int = Field(100, description="FLAME identity components it is conditioned on")
-    weight_norm: bool = Field(True, description="weight-normalised linear layers")
-    softplus_beta: float = Field(100.0, description="Softplus beta")
     zero_init: bool = Field(True, description="zero the output layer: D starts as the identity")
 
 
@@ -86,26 +94,13 @@ class DeformerConfig(StageConfig):
     canonical_jaw: float = Field(0.2, description="canonical jaw opening (rad about x)")
 
 
-class NormalConfig(StageConfig):
+class NormalConfig(PointMLPConfig):
     """Normal MLP N (shape-neutral point + [z_detail, shape feature f_s] -> normal, feature f_n)."""
 
-    width: int = Field(256, description="hidden width")
-    depth: int = Field(8, description="hidden layers")
-    skip_in: tuple[int, ...] = Field((4,), description="linear layers that get the embedded input again")
-    multires: int = Field(6, description="positional-encoding frequencies (39-d input at 6)")
-    weight_norm: bool = Field(True, description="weight-normalised linear layers")
-    softplus_beta: float = Field(100.0, description="Softplus beta of the hidden activations")
 
-
-class TextureConfig(StageConfig):
+class TextureConfig(PointMLPConfig):
     """Texture MLP T (shape-neutral point + [z_color, pose 15, expression 50, f_s, f_n] -> colour)."""
 
-    width: int = Field(256, description="hidden width")
-    depth: int = Field(8, description="hidden layers")
-    skip_in: tuple[int, ...] = Field((4,), description="linear layers that get the embedded input again")
-    multires: int = Field(6, description="positional-encoding frequencies")
-    weight_norm: bool = Field(True, description="weight-normalised linear layers")
-    softplus_beta: float = Field(100.0, description="Softplus beta of the hidden activations")
     global_orient: bool | None = Field(
         None,
         description="feed the global head rotation to T (the paper's theta and the reference code "
@@ -158,134 +153,20 @@ class ModelConfig(StageConfig):
         )
 
 
-class TrainConfig(StageConfig):
-    """Stage-1 optimisation (reference/ganhead.md §2.5, §2.8, §2.11)."""
+class MeshConfig(StageConfig):
+    """Canonical mesh extraction (multi-resolution occupancy search + marching cubes)."""
 
-    stage: Literal[1, 2] = Field(
-        1,
-        description="1: geometry + deformer; 2: precompute, then normal + texture "
-        "(needs --resume with a stage-1 or stage-2 checkpoint; settings in [stage2])",
+    resolution: int = Field(
+        256, description="cells per axis of the final grid (rounded up to coarse_resolution x 2^k)"
     )
-    seed: int = Field(42, description="seed of the initialisation, the batch order and the point draws")
-    lr: float = Field(1e-3, description="Adam learning rate")
-    lr_final_frac: float = Field(
-        1.0,
-        ge=0.0,
-        le=1.0,
-        description="stage 1: cosine decay of lr to lr x this at the last step (1: constant, the reference)",
+    coarse_resolution: int = Field(32, description="cells per axis of the first, dense grid")
+    dilate: int = Field(1, description="cells around a sign-change cell that are refined too")
+    padding: float = Field(
+        0.15, description="margin around the canonical FLAME box (training-frame units; hair, shoulders)"
     )
-    lr_decay_start: float = Field(
-        0.0, ge=0.0, lt=1.0, description="stage 1: fraction of the run at constant lr before the cosine decay"
+    min_component: float = Field(
+        0.25,
+        description="drop connected components with fewer faces than this x the largest's "
+        "(floaters of an under-trained field; a head is one piece)",
     )
-    adam_betas: tuple[float, float] = Field((0.9, 0.999), description="Adam betas")
-    grad_clip: float = Field(0.1, description="clip the global gradient norm to this (0: off)")
-    batch_size: int = Field(32, description="scans per step per process")
-    points_near: int = Field(2000, description="near-surface occupancy points per scan per step")
-    points_uniform: int = Field(250, description="uniform-box occupancy points per scan per step")
-    passes_per_epoch: int = Field(10, description="one epoch visits every scan this many times")
-    max_epochs: int = Field(300, description="training length in epochs")
-    max_steps: int | None = Field(None, description="stop after this many steps (overrides max_epochs)")
-    lambda_occ: float = Field(1.0, description="weight of the posed-space occupancy BCE")
-    lambda_flame: float = Field(1.0, description="weight of the FLAME skinning / blend-basis loss")
-    lambda_disp: float = Field(10.0, description="weight of the shape-removal loss")
-    lambda_reg: float = Field(1e-3, description="weight of mean(z_shape^2) (counted once)")
-    lambda_bone_occ: float = Field(1.0, description="weight of the bone occupancy loss (first epochs)")
-    lambda_bone_w: float = Field(10.0, description="weight of the joint skinning-weight loss (first epochs)")
-    pretrain_epochs: int = Field(1, description="epochs with the bone losses on")
-    bone_points: int = Field(5, description="points per bone for the bone occupancy loss")
-    bone_jitter: float = Field(
-        0.1, description="std of the jitter of the bone points' positions along the bone"
-    )
-    flame_weight_w: float = Field(0.2, description="FLAME loss: weight of the skinning-weight term")
-    flame_weight_pose: float = Field(100.0, description="FLAME loss: weight of the pose-basis term")
-    flame_weight_expr: float = Field(100.0, description="FLAME loss: weight of the expression-basis term")
-    flame_max_sq_dist: float = Field(0.1, description="FLAME loss uses points within this squared distance")
-    flame_targets: Literal["live", "precomputed_first_epoch"] = Field(
-        "live",
-        description="'live': nearest canonical FLAME vertex of the current canonical points; "
-        "'precomputed_first_epoch': the skin-targets stage's surface points during the pretrain epochs",
-    )
-    objective: Objective = Field(
-        "paper",
-        description="stage-1 objective: 'paper' (the default) or 'reference-code' (the authors' "
-        "code); sets every stage-1 switch below that is not set (table: headprep.model.losses)",
-    )
-    shape_reg_count: Literal[1, 2] | None = Field(
-        None,
-        description="mean(z_shape^2) enters the total this many times (paper 1; code 2: reg_shape "
-        "+ reg_lbs); unset: the objective's",
-    )
-    occ_average: Literal["rooted_per_scan", "all_points"] | None = Field(
-        None,
-        description="occupancy BCE averaged over the points with a root, per scan ('rooted_per_scan'), "
-        "or over all points (code; no-root points carry the constant logit -1000); unset: the objective's",
-    )
-    flame_nn_points: Literal["canonical", "neutral"] | None = Field(
-        None,
-        description="FLAME-loss nearest vertex (shaped canonical FLAME mesh) of the canonical point x_c "
-        "or of the shape-neutral x_n = D(x_c) (code); unset: the objective's",
-    )
-    flame_grad: Literal["skinning", "deformer"] | None = Field(
-        None,
-        description="FLAME loss trains C only (input detached), or also D and the root through "
-        "x_n (code); unset: the objective's",
-    )
-    flame_average: Literal["rooted_per_scan", "near_pooled"] | None = Field(
-        None,
-        description="FLAME loss over near points with a root, per scan, or over all near points "
-        "pooled over the batch (code); unset: the objective's",
-    )
-    bone_occ_points: Literal["neutral", "through_shape_removal"] | None = Field(
-        None,
-        description="bone-occupancy points on the zero-identity skeleton go to G as they are, or "
-        "through D with the scan's betas first (code); unset: the objective's",
-    )
-    joint_weight_points: Literal["midpoints", "child_joints"] | None = Field(
-        None,
-        description="parent one-hot weight targets at the bone midpoints, or at the child joints "
-        "(code: two targets there); unset: the objective's",
-    )
-    precision: Literal["fp32", "bf16"] = Field(
-        "fp32",
-        description="bf16 autocast of the generator and occupancy net (CUDA only; root finding stays "
-        "fp32); fp32 for reproduction",
-    )
-    device: Literal["auto", "cpu", "cuda"] = Field(
-        "auto", description="training device", json_schema_extra=_NC
-    )
-    num_workers: int = Field(0, description="data-loader worker processes", json_schema_extra=_NC)
-    log_every: int = Field(10, description="metrics CSV row every N steps", json_schema_extra=_NC)
-    checkpoint_every: int = Field(1000, description="checkpoint every N steps", json_schema_extra=_NC)
-    progress: bool = Field(True, description="rich progress bar on rank 0", json_schema_extra=_NC)
-    ddp_timeout_min: float = Field(
-        360.0,
-        gt=0,
-        description="torchrun: timeout of the process group's collectives and barriers in minutes "
-        "(the barrier after the stage-2 precompute waits for the slowest rank; NCCL's default is 10)",
-        json_schema_extra=_NC,
-    )
-
-    def switches(self) -> Stage1Switches:
-        """The stage-1 switches: the objective's, with the explicitly set ones replaced."""
-        return resolve(STAGE1, self.objective, {k: getattr(self, k) for k in STAGE1_SWITCHES})
-
-    @classmethod
-    def tiny(cls) -> "TrainConfig":
-        """Small preset: a few hundred points per scan, short runs, a larger learning rate.
-
-        The skinning-weight term of the FLAME loss weighs 2.0 (reference 0.2): with the
-        32-wide C and a few hundred steps, at 0.2 the learned weights stall at one constant
-        output over the whole head (0.89 on the head bone, L1 0.22 to FLAME's); at 2.0 they
-        reach a median L1 of 0.06 in 400 steps on the demo data
-        (tests/train/test_demo_overfit.py).
-        """
-        return cls(
-            flame_weight_w=2.0,
-            lr=3e-3,
-            batch_size=2,
-            points_near=256,
-            points_uniform=64,
-            max_epochs=30,
-            checkpoint_every=200,
-            bone_points=3,
-        )
+    chunk: int = Field(65536, description="points per network evaluation", json_schema_extra=_NC)

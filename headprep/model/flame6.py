@@ -133,6 +133,18 @@ class Flame6(nn.Module):
             betas=p.betas.to(self.dtype),
         )
 
+    def vertex_attributes(self, idx: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Skinning weights and blend bases at vertex ids (B, N): w (B,N,J), P (B,N,P,3), E (B,N,3,E)."""
+        return self.weights[idx], self.posedirs_v[idx], self.exprdirs_v[idx]
+
+    def surface_attributes(self, face: Tensor, bary: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """:meth:`vertex_attributes` interpolated on faces (B, N) with barycentrics (B, N, 3)."""
+        tri = self.faces[face]  # (B, N, 3)
+        w = torch.einsum("bnc,bncj->bnj", bary, self.weights[tri])
+        P = torch.einsum("bnc,bnckd->bnkd", bary, self.posedirs_v[tri])
+        E = torch.einsum("bnc,bncde->bnde", bary, self.exprdirs_v[tri])
+        return w, P, E
+
 
 def params_to(p: FlameParams, device, dtype: torch.dtype | None = None) -> FlameParams:
     """Move (and optionally cast) every field of ``p``."""

@@ -6,80 +6,28 @@
 and the training scans' FLAME identities ``train_betas`` (what generation samples new
 identities from). ``fine_trained`` is False until stage 2 has run: a model loaded from a
 stage-1 checkpoint then has geometry only, and inference falls back to mesh normals and
-grey colours.
+grey colours. The model owns its stage-2 losses (:meth:`GANHeadFull.get_loss_dict`, with
+the weights and switches it was built with; the reductions are in
+:mod:`headprep.model.losses_fine`).
 
 Shape legend: B scans, P points per scan, n_d / n_c code sizes, F feature sizes.
 """
 
-from dataclasses import dataclass
+import hashlib
 
 import torch
 from torch import Tensor, nn
 
 from headprep.flame.model import FlameModel, FlameParams
-from headprep.model.config import ModelConfig, TrainConfig
+from headprep.model.batch import Stage2Batch
+from headprep.model.config import ModelConfig
 from headprep.model.fields.normal import NormalField
 from headprep.model.fields.texture import TextureField, texture_thetas
-from headprep.model.flame6 import SkinCond, params_to
-from headprep.model.ganhead import GANHead
-
-
-@dataclass
-class Stage2Batch:
-    """One stage-2 step's data (training frame; FLAME parameters in FLAME-frame values).
-
-    Attributes:
-        index: (B,) long rows of the code tables.
-        flame: the scans' FLAME parameters (the pose of the surface samples).
-        surf_points: (B, Ms, 3) posed surface samples.
-        surf_normals: (B, Ms, 3) their unit outward normals.
-        surf_colors: (B, Ms, 3) their colours in [0, 1].
-        view_orient: (B, 3) global orientation (axis-angle) of each scan's view of this step.
-        pix_canonical: (B, Mp, 3) precomputed canonical points of the view's pixels.
-        pix_rgb: (B, Mp, 3) the view's RGB at those pixels, [0, 1].
-        pix_normal: (B, Mp, 3) the view's normal map decoded to vectors (2 v - 1).
-        pix_weight: (B, Mp) 1 where the pixel is supervised (scan and model both hit it), else 0.
-        pix_coverage: (B,) supervised pixels of the view / S^2 (``stage2.image_average =
-            "whole_image"``), or None.
-        surf_color_range: (B, 2) min and max over all channels of each scan's stored surface
-            colours (``stage2.surface_color_norm = "minmax_per_scan"``), or None.
-    """
-
-    index: Tensor
-    flame: FlameParams
-    surf_points: Tensor
-    surf_normals: Tensor
-    surf_colors: Tensor
-    view_orient: Tensor
-    pix_canonical: Tensor
-    pix_rgb: Tensor
-    pix_normal: Tensor
-    pix_weight: Tensor
-    pix_coverage: Tensor | None = None
-    surf_color_range: Tensor | None = None
-
-    def to(self, device: torch.device | str, dtype: torch.dtype = torch.float32) -> "Stage2Batch":
-        f = lambda t: t.to(device=device, dtype=dtype)  # noqa: E731
-        opt = lambda t: None if t is None else f(t)  # noqa: E731
-        return Stage2Batch(
-            index=self.index.to(device),
-            flame=params_to(self.flame, device, dtype),
-            **{
-                k: f(getattr(self, k))
-                for k in (
-                    "surf_points",
-                    "surf_normals",
-                    "surf_colors",
-                    "view_orient",
-                    "pix_canonical",
-                    "pix_rgb",
-                    "pix_normal",
-                    "pix_weight",
-                )
-            },
-            pix_coverage=opt(self.pix_coverage),
-            surf_color_range=opt(self.surf_color_range),
-        )
+from headprep.model.flame6 import SkinCond
+from headprep.model.ganhead import GANHead, OutputKey
+from headprep.model.loss_config import Stage1LossConfig, Stage2LossConfig
+from headprep.model.losses_fine import image_term, masked_mean, minmax_colors, required
+from headprep.model.objective import Stage2Switches
 
 
 def with_orient(p: FlameParams, global_orient: Tensor) -> FlameParams:
@@ -103,15 +51,28 @@ class GANHeadFull(nn.Module):
         cfg: network sizes.
         flame: the FLAME-format model (FLAME frame).
         n_scans: rows of the code tables.
-        train_cfg: stage-1 loss settings (for ``coarse``).
+        coarse_loss_cfg: stage-1 loss settings and precision (for ``coarse``).
+        loss_cfg: stage-2 loss weights and switches of :meth:`get_loss_dict` (default: the
+            reference values).
     """
 
+    LOSS_KEYS = tuple(
+        "loss rgb_2d normal_2d color_3d normal_3d reg_detail reg_color cos_3d frac_root frac_pixels".split()
+    )
+    """The keys of :meth:`get_loss_dict`, in the metrics CSV's order."""
+
     def __init__(
-        self, cfg: ModelConfig, flame: FlameModel, n_scans: int, train_cfg: TrainConfig | None = None
+        self,
+        cfg: ModelConfig,
+        flame: FlameModel,
+        n_scans: int,
+        coarse_loss_cfg: Stage1LossConfig | None = None,
+        loss_cfg: Stage2LossConfig | None = None,
     ) -> None:
         super().__init__()
         self.cfg = cfg
-        self.coarse = GANHead(cfg, flame, n_scans, train_cfg)
+        self.loss_cfg = loss_cfg or Stage2LossConfig()
+        self.coarse = GANHead(cfg, flame, n_scans, coarse_loss_cfg)
         self.z_detail = nn.Embedding(n_scans, cfg.dim_detail)
         self.z_color = nn.Embedding(n_scans, cfg.dim_color)
         nn.init.zeros_(self.z_detail.weight)
@@ -121,7 +82,6 @@ class GANHeadFull(nn.Module):
         self.texture = TextureField(cfg, f_s, self.normal.feature_dim)
         self.register_buffer("train_betas", torch.zeros(n_scans, cfg.shape_removal.n_betas))
         self.register_buffer("fine_trained", torch.tensor(False))
-        self.stage2_cfg = None  # the loss settings, set by the stage-2 trainer
 
     @property
     def n_scans(self) -> int:
@@ -184,12 +144,78 @@ class GANHeadFull(nn.Module):
         return n.reshape(B, P, 3)
 
     def forward(self, batch: Stage2Batch) -> dict[str, Tensor]:
-        """Stage-2 losses of one batch (:func:`headprep.model.losses_fine.stage2_loss_dict`)."""
-        from headprep.model.losses_fine import stage2_loss_dict
+        """Stage-2 losses of one batch (:meth:`get_loss_dict`)."""
+        return self.get_loss_dict(batch)
 
-        if self.stage2_cfg is None:
-            raise RuntimeError("set model.stage2_cfg before computing stage-2 losses")
-        return stage2_loss_dict(self, batch, self.stage2_cfg)
+    def get_loss_dict(self, batch: Stage2Batch, switches: Stage2Switches | None = None) -> dict[str, Tensor]:
+        """All stage-2 terms of one batch (:mod:`headprep.model.losses_fine`); ``"loss"`` is the
+        weighted total.
+
+        ``switches``: the objective's switches (default
+        ``loss_cfg.switches(cfg.texture.global_orient)``; T's global rotation itself is
+        ``cfg.texture.global_orient``).
+        """
+        cfg = self.loss_cfg
+        sw = switches or cfg.switches(self.cfg.texture.global_orient)
+        coarse = self.coarse
+        f6 = coarse.flame6
+        betas = batch.flame.betas.to(f6.dtype)
+        z_d, z_c = self.z_detail(batch.index), self.z_color(batch.index)
+        # 1. surface samples: frozen root finding in the scans' poses
+        cond = f6.skin_cond(batch.flame)
+        with torch.no_grad():
+            vol = coarse.volume(batch.index)
+            out = coarse.get_outputs(batch.surf_points, cond, vol)
+        valid = out[OutputKey.VALID].to(batch.surf_points.dtype)
+        w_surf = valid if sw.surface_average == "rooted" else torch.ones_like(valid)
+        x_c = out[OutputKey.CANONICAL].detach()
+        fields = self.canonical_fields(x_c, betas, vol, z_d, z_c, self.thetas(batch.flame))
+        n_posed = self.posed_normals(fields["normal"], x_c, cond)
+        cos = (n_posed * batch.surf_normals).sum(-1)
+        l_normal_3d = masked_mean(1.0 - cos, w_surf)
+        colors = batch.surf_colors  # [0, 1]
+        if sw.surface_color_norm == "minmax_per_scan":  # the reference's per-scan stretch to [0, 1]
+            colors = minmax_colors(colors, required(batch.surf_color_range, "surf_color_range"))
+        l_color_3d = masked_mean((fields["color"] - (2.0 * colors - 1.0)).square().sum(-1), w_surf)
+        # 2. the step's view: precomputed canonical points, skinned to the view's pose
+        view = with_orient(batch.flame, batch.view_orient)
+        cond_img = f6.skin_cond(view)
+        px = batch.pix_canonical
+        img = self.canonical_fields(px, betas, vol, z_d, z_c, self.thetas(view))
+        n_img = self.posed_normals(img["normal"], px, cond_img)
+        w = batch.pix_weight
+        err_normal = (n_img - batch.pix_normal).square().mean(-1)
+        err_rgb = (img["color"] - (2.0 * batch.pix_rgb - 1.0)).square().mean(-1)
+        whole = sw.image_average == "whole_image"  # per scan: sum over the supervised pixels / S^2
+        cover = required(batch.pix_coverage, "pix_coverage") if whole else None
+        l_normal_2d = image_term(err_normal, w, cover)
+        l_rgb_2d = image_term(err_rgb, w, cover)
+        # 3. code regularisers
+        l_reg_detail = z_d.square().mean()
+        l_reg_color = z_c.square().mean()
+        total = (
+            cfg.lambda_rgb_2d * l_rgb_2d
+            + cfg.lambda_normal_2d * l_normal_2d
+            + cfg.lambda_color_3d * l_color_3d
+            + cfg.lambda_normal_3d * l_normal_3d
+            + cfg.lambda_reg_detail * l_reg_detail
+            + cfg.lambda_reg_color * l_reg_color
+        )
+        with torch.no_grad():
+            metrics = {
+                "cos_3d": masked_mean(cos, valid),
+                "frac_root": valid.mean(),
+                "frac_pixels": w.mean(),
+            }
+        terms = {
+            "rgb_2d": l_rgb_2d,
+            "normal_2d": l_normal_2d,
+            "color_3d": l_color_3d,
+            "normal_3d": l_normal_3d,
+            "reg_detail": l_reg_detail,
+            "reg_color": l_reg_color,
+        }
+        return {"loss": total, **terms, **metrics}
 
 
 def coarse_state_hash(model: GANHead) -> str:
@@ -198,8 +224,6 @@ def coarse_state_hash(model: GANHead) -> str:
     The same weights give the same hash whichever checkpoint file (stage 1 or a stage-2
     checkpoint holding them frozen) they come from.
     """
-    import hashlib
-
     h = hashlib.sha256()
     for name, t in sorted(model.state_dict().items()):
         a = t.detach().cpu().contiguous()
@@ -208,4 +232,4 @@ def coarse_state_hash(model: GANHead) -> str:
     return h.hexdigest()
 
 
-__all__ = ["GANHeadFull", "Stage2Batch", "coarse_state_hash", "with_orient"]
+__all__ = ["GANHeadFull", "coarse_state_hash", "with_orient"]

@@ -3,6 +3,9 @@
 Total = l_occ BCE + l_flame L_lbs + l_disp L_deshape + n_reg l_reg mean(z^2) [+ first epochs:
 l_bone_occ bone BCE + l_bone_w joint-weight MSE]. Stage 2 is :mod:`headprep.model.losses_fine`.
 
+This module holds the loss terms as functions of tensors (no model, no config);
+:meth:`headprep.model.ganhead.GANHead.get_loss_dict` combines them.
+
 Objectives
 ----------
 Each stage has an ``objective``: ``train.objective`` (stage 1) and ``stage2.objective``
@@ -50,12 +53,7 @@ Under ``"paper"``, in detail:
 """  # noqa: E501
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor
-
-from headprep.model.config import TrainConfig
-from headprep.model.ganhead import GANHead, OutputKey, Stage1Batch
-from headprep.model.objective import Stage1Switches
 
 
 def nearest_vertex(points: Tensor, verts: Tensor, chunk: int = 2048) -> tuple[Tensor, Tensor]:
@@ -75,35 +73,19 @@ def nearest_vertex(points: Tensor, verts: Tensor, chunk: int = 2048) -> tuple[Te
     return idx, d2
 
 
-def flame_targets_vertex(model: GANHead, idx: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """Per-vertex FLAME6 attributes at vertex ids (B, N): w (B,N,J), P (B,N,P,3), E (B,N,3,E)."""
-    f = model.flame6
-    return f.weights[idx], f.posedirs_v[idx], f.exprdirs_v[idx]
-
-
-def flame_targets_bary(model: GANHead, face: Tensor, bary: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """Barycentric FLAME6 attributes on faces (B, N) with weights (B, N, 3)."""
-    f = model.flame6
-    tri = f.faces[face]  # (B, N, 3)
-    w = torch.einsum("bnc,bncj->bnj", bary, f.weights[tri])
-    P = torch.einsum("bnc,bnckd->bnkd", bary, f.posedirs_v[tri])
-    E = torch.einsum("bnc,bncde->bnde", bary, f.exprdirs_v[tri])
-    return w, P, E
-
-
 def flame_basis_loss(
     pred: tuple[Tensor, Tensor, Tensor],
     target: tuple[Tensor, Tensor, Tensor],
     mask: Tensor,
-    cfg: TrainConfig,
+    weights: tuple[float, float, float],
     pooled: bool = False,
 ) -> Tensor:
-    """a_w|w - w*|^2 + a_p|P - P*|^2 + a_e|E - E*|^2 averaged over each scan's masked points,
-    then over the scans (a mean of per-scan means: data-parallel ranks average to the same value);
-    ``pooled``: over the masked points of the whole batch (the reference code)."""
+    """a_w|w - w*|^2 + a_p|P - P*|^2 + a_e|E - E*|^2 (``weights`` = (a_w, a_p, a_e)) averaged over
+    each scan's masked points, then over the scans (a mean of per-scan means: data-parallel
+    ranks average to the same value); ``pooled``: over the masked points of the whole batch
+    (the reference code)."""
     m = mask.to(pred[0].dtype)
     terms = [(p - t).square().flatten(2).sum(-1) for p, t in zip(pred, target)]  # each (B, N)
-    weights = (cfg.flame_weight_w, cfg.flame_weight_pose, cfg.flame_weight_expr)
     if pooled:
         return sum(a * (t * m).sum() for a, t in zip(weights, terms)) / m.sum().clamp_min(1.0)
     n = m.sum(-1).clamp_min(1.0)  # (B,)
@@ -148,86 +130,11 @@ def joint_weight_targets(
     return pts, tgt
 
 
-def stage1_loss_dict(
-    model: GANHead,
-    batch: Stage1Batch,
-    cfg: TrainConfig,
-    *,
-    pretrain: bool,
-    precomputed_targets: bool,
-    switches: Stage1Switches | None = None,
-) -> dict[str, Tensor]:
-    """All stage-1 terms of one batch (see the module docstring); ``"loss"`` is the weighted total.
+def per_scan_mean(values: Tensor, weight: Tensor) -> Tensor:
+    """(B, M) values -> (B,) weighted means of each scan's row (0 where a row has no weight)."""
+    return (values * weight).sum(-1) / weight.sum(-1).clamp_min(1.0)
 
-    ``switches``: the objective's switches (default ``cfg.switches()``).
-    """
-    sw = switches or cfg.switches()
-    f6, deformer = model.flame6, model.deformer
-    cond = f6.skin_cond(batch.flame)
-    betas = cond.betas
-    shaped = f6.canonical(betas)  # canonical FLAME6 mesh with the scans' identities
-    neutral = f6.canonical(betas, zero_shape=True)
-    vol = model.volume(batch.index)
-    out = model.get_outputs(batch.points, cond, vol)
-    valid = out[OutputKey.VALID]
-    logits = out[OutputKey.LOGITS]
-    # 1. occupancy BCE in posed space over points with a root (or over all: reference code)
-    bce = F.binary_cross_entropy_with_logits(logits, batch.labels, reduction="none")
-    vf = valid.to(bce.dtype)
-    if sw.occ_average == "all_points":
-        l_occ = bce.mean()
-    else:
-        l_occ = ((bce * vf).sum(-1) / vf.sum(-1).clamp_min(1.0)).mean()  # per-scan means, then their mean
-    # 2. FLAME skinning / blend-basis loss (trains C; its inputs are detached unless flame_grad)
-    x_c = out[OutputKey.CANONICAL].detach()
-    if precomputed_targets:
-        if batch.nn_face is None or batch.nn_bary is None or batch.nn_dist is None:
-            raise ValueError("precomputed FLAME targets requested but the batch has none")
-        target = flame_targets_bary(model, batch.nn_face, batch.nn_bary)
-        near = batch.nn_dist.square() < cfg.flame_max_sq_dist
-    else:
-        query = x_c if sw.flame_nn_points == "canonical" else out[OutputKey.NEUTRAL].detach()
-        idx, d2 = nearest_vertex(query, shaped["vertices"])
-        target = flame_targets_vertex(model, idx)
-        near = d2 < cfg.flame_max_sq_dist
-    x_n = out[OutputKey.NEUTRAL]
-    pred = deformer.skinning(x_n.detach() if sw.flame_grad == "skinning" else x_n)
-    if sw.flame_average == "near_pooled":
-        l_flame = flame_basis_loss(pred, target, near, cfg, pooled=True)
-    else:
-        l_flame = flame_basis_loss(pred, target, near & valid, cfg)
-    # 3. shape removal on the canonical FLAME vertices: D(M(beta, theta0), beta) ~ M(0, theta0)
-    l_disp = F.mse_loss(deformer.shape_removal(shaped["vertices"], betas[:, None]), neutral["vertices"])
-    # 4. code regulariser (once; twice in the reference code)
-    z = model.z_shape(batch.index)
-    l_reg = z.square().mean()
-    total = (
-        cfg.lambda_occ * l_occ
-        + cfg.lambda_flame * l_flame
-        + cfg.lambda_disp * l_disp
-        + cfg.lambda_reg * sw.shape_reg_count * l_reg
-    )
-    terms = {"occ": l_occ, "flame": l_flame, "disp": l_disp, "reg": l_reg}
-    # 5. first-epoch bone losses on the shape-neutral skeleton
-    if pretrain:
-        if batch.item_seeds:
-            gen = [torch.Generator().manual_seed(int(s)) for s in batch.item_seeds]
-        else:
-            gen = torch.Generator().manual_seed(int(batch.seed))
-        parents = f6.layer.parents
-        joints0 = neutral["joints"]  # canonical: zero translation
-        pts = bone_points(joints0, parents, cfg.bone_points, cfg.bone_jitter, gen)
-        if sw.bone_occ_points == "through_shape_removal":
-            pts = deformer.shape_removal(pts, betas[:, None])
-        bone_logits, _ = model.neutral_logits(pts, vol)
-        l_bone_occ = F.binary_cross_entropy_with_logits(bone_logits, torch.ones_like(bone_logits))
-        jpts, jtgt = joint_weight_targets(joints0, parents, sw.joint_weight_points)
-        l_bone_w = F.mse_loss(deformer.skinning(jpts)[0], jtgt)
-        total = total + cfg.lambda_bone_occ * l_bone_occ + cfg.lambda_bone_w * l_bone_w
-        terms |= {"bone_occ": l_bone_occ, "bone_w": l_bone_w}
-    with torch.no_grad():
-        pred_in, gt_in = logits > 0, batch.labels > 0.5
-        inter = (pred_in & gt_in).sum()
-        union = (pred_in | gt_in).sum().clamp_min(1)
-        metrics = {"iou": inter / union, "frac_root": vf.mean(), "frac_flame": (near & valid).float().mean()}
-    return {"loss": total, **terms, **{k: v.detach() for k, v in metrics.items()}}
+
+def binary_iou(pred_in: Tensor, gt_in: Tensor) -> Tensor:
+    """|pred & gt| / |pred | gt| of two boolean masks (0 when both are empty)."""
+    return (pred_in & gt_in).sum() / (pred_in | gt_in).sum().clamp_min(1)

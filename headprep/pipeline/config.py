@@ -3,7 +3,8 @@
 Unknown keys are an error (E401) that lists the valid ones; ``--set section.key=value``
 overrides are parsed as JSON with a plain-string fallback (weasel's ``_parse_override``).
 Fields marked ``json_schema_extra={"cache": False}`` (workers, verbosity) do not enter
-cache keys.
+cache keys. The stage sections are those of the stage registry (:data:`headprep.stages.STAGES`),
+in stage order, each the stage's ``Config``.
 
 Every count and size has an upper bound as well as a lower one (``Field(ge=..., le=...)``):
 a value past it is E402 naming the allowed range, and ``headprep config show`` prints each
@@ -12,23 +13,16 @@ take everywhere). Config files are UTF-8 TOML (anything else is E402).
 """
 
 import json
-import os
 import tomllib
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, ValidationError
+from pydantic import Field, ValidationError, create_model
 
+from headprep.config_base import MAX_SEED, StageConfig
 from headprep.errors import ConfigError
-from headprep.stages import clean as _clean
-from headprep.stages import fit_flame as _fit
-from headprep.stages import landmarks as _lmk
-from headprep.stages import render as _render
-from headprep.stages import sample as _sample
-from headprep.stages import skin_targets as _skin
-from headprep.stages.base import StageConfig
-
-MAX_SEED = 2**32 - 1
+from headprep.flame.config import FlameConfig
+from headprep.stages import STAGES, get_spec
 
 
 class RunConfig(StageConfig):
@@ -39,28 +33,6 @@ class RunConfig(StageConfig):
         1, ge=1, le=1024, description="local worker processes", json_schema_extra={"cache": False}
     )
     executor: Literal["local", "ray"] = Field("local", json_schema_extra={"cache": False})
-
-
-class FlameConfig(StageConfig):
-    """Which FLAME model to use."""
-
-    source: Literal["standin", "files"] = Field(
-        "standin",
-        description="'files' reads the real FLAME files from `dir`; 'standin' builds "
-        "the seeded FLAME-format stand-in (tests, demo)",
-    )
-    dir: str | None = Field(None, description="folder of the FLAME files (else $HEADPREP_FLAME_DIR)")
-    model_file: str = Field("generic_model.pkl", description="FLAME 2020 generic_model.pkl or flame2023.pkl")
-    embedding_file: str = Field(
-        "flame_static_embedding_68.pkl",
-        description="TF_FLAME 68-point static embedding or DECA landmark_embedding.npy",
-    )
-    masks_file: str = Field("FLAME_masks.pkl", description="region masks (optional but recommended)")
-    standin_seed: int = Field(0, ge=0, le=MAX_SEED, description="seed of the stand-in model")
-
-    def resolved_dir(self) -> Path | None:
-        d = self.dir or os.environ.get("HEADPREP_FLAME_DIR")
-        return Path(d) if d else None
 
 
 class FitImportConfig(StageConfig):
@@ -93,19 +65,27 @@ class FitImportConfig(StageConfig):
     )
 
 
-class PipelineConfig(StageConfig):
-    """The whole pipeline."""
+def _stage_sections() -> dict:
+    """One section per registered stage, in stage order: ``[<config_key>]`` holds its Config."""
+    sections = {}
+    for stage in STAGES:
+        cls = get_spec(stage.name).config_cls
+        sections[stage.config_key] = (cls, cls())
+    return sections
 
-    name: str = Field("default", json_schema_extra={"cache": False})
-    run: RunConfig = RunConfig()
-    flame: FlameConfig = FlameConfig()
-    clean: _clean.Config = _clean.Config()
-    render: _render.Config = _render.Config()
-    landmarks: _lmk.Config = _lmk.Config()
-    fit_flame: _fit.Config = _fit.Config()
-    sample: _sample.Config = _sample.Config()
-    skin_targets: _skin.Config = _skin.Config()
-    fit_import: FitImportConfig = FitImportConfig()
+
+# The whole pipeline: [run], [flame], one section per stage (headprep.stages.STAGES), [fit_import].
+PipelineConfig = create_model(
+    "PipelineConfig",
+    __base__=StageConfig,
+    __doc__="The whole pipeline.",
+    __module__=__name__,
+    name=(str, Field("default", json_schema_extra={"cache": False})),
+    run=(RunConfig, RunConfig()),
+    flame=(FlameConfig, FlameConfig()),
+    **_stage_sections(),
+    fit_import=(FitImportConfig, FitImportConfig()),
+)
 
 
 def _valid_keys(model_cls, prefix: str = "") -> list[str]:

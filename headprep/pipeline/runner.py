@@ -25,7 +25,8 @@ from headprep.cache import META, Cache, load_output, stage_key
 from headprep.errors import CacheError, HeadprepError
 from headprep.pipeline.config import PipelineConfig
 from headprep.pipeline.executors import Died
-from headprep.scan.load import load_scan, scan_content_hash
+from headprep.pipeline.fit_import import imported_key, require_imported
+from headprep.scan.load import read_scan, scan_content_hash
 from headprep.scan.manifest import Manifest, ScanRow, resolve_inside
 from headprep.stages import STAGE_ORDER, get_spec
 
@@ -79,22 +80,20 @@ def scan_hash(row: ScanRow, root: Path) -> str:
 
 @lru_cache(maxsize=16)
 def _flame_hash(flame_json: str) -> str:
+    from headprep.flame.config import FlameConfig
     from headprep.flame.source import flame_files_hash
-    from headprep.pipeline.config import FlameConfig
 
     return flame_files_hash(FlameConfig.model_validate_json(flame_json))
 
 
 def imported_fit_key(name: str, row: ScanRow, cfg: PipelineConfig, root: Path, scan_info: dict, key_of):
     """With ``fit_import.source = "imported"``, fit-flame's key is the import's (from the
-    pkl's bytes, the scan and FLAME, not the landmarks: :func:`headprep.export.import_fits.imported_key`)
+    pkl's bytes, the scan and FLAME, not the landmarks: :func:`headprep.pipeline.fit_import.imported_key`)
     and fit-flame is never computed, only found (E636 when not imported); else None. The
     implicit stages upstream of fit-flame (clean) keep their keys: the stages after it read
     their meshes."""
     if name != "fit-flame" or cfg.fit_import.source != "imported":
         return None
-    from headprep.export.import_fits import imported_key
-
     implicit, todo = {}, list(get_spec(name).upstream)
     while todo:
         spec = get_spec(up := todo.pop())
@@ -268,8 +267,6 @@ def _execute_stage(
         keys = stage_keys(stage, row, cfg, root)
         key = keys[stage]
         if stage == "fit-flame" and cfg.fit_import.source == "imported":  # found, never fitted here
-            from headprep.export.import_fits import require_imported
-
             flags = entry_flags(stage, require_imported(cache, row, key).path)  # E636 / E202
             return TaskResult(stage, sid, "cached", key, time.perf_counter() - t0, flags=flags)
         if not force and (hit := cache.lookup(stage, sid, key)) is not None:
@@ -396,7 +393,7 @@ def _under(path, root: Path) -> bool:
 def _load_row(row: ScanRow, root: Path):
     mesh = resolve_inside(root, row.mesh, row.scan_id)
     tex = resolve_inside(root, row.texture, row.scan_id) if row.texture else None
-    return load_scan(
+    return read_scan(
         mesh,
         scan_id=row.scan_id,
         unit=row.unit,
@@ -429,8 +426,8 @@ def compute_platform() -> dict:
 
 @lru_cache(maxsize=4)
 def _flame(flame_json: str):
+    from headprep.flame.config import FlameConfig
     from headprep.flame.source import get_flame
-    from headprep.pipeline.config import FlameConfig
 
     return get_flame(FlameConfig.model_validate_json(flame_json))
 

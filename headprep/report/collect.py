@@ -51,22 +51,23 @@ def read_or_none(path: Path) -> dict | None:
 
 def collect_scan(cfg, manifest, cache: Cache, row, stages: list[str], latest: bool) -> ScanInfo:
     """Stage states, outputs and problems of one scan."""
-    from headprep.infer.evaluate import latest_entry
-    from headprep.pipeline.runner import output_flags, stage_keys
+    from headprep.pipeline.outputs import config_keys, find_outputs
+    from headprep.pipeline.runner import output_flags
 
     info = ScanInfo(row.scan_id, unit=row.unit)
-    keys: dict[str, str] = {}
+    keys: dict[str, str] | None = None
     if not latest:
         try:
-            keys = stage_keys(stages[-1], row, cfg, manifest.root)
+            keys = config_keys(row, stages, cfg, manifest.root)
         except HeadprepError as exc:
             for s in stages:
                 info.status[s] = "failed"
             info.failures[stages[0]] = exc.to_dict()
             info.level = "bad"
             return info
+    entries = find_outputs(cache, row.scan_id, stages, keys)
     for s in stages:
-        entry = latest_entry(cache, s, row.scan_id) if latest else cache.lookup(s, row.scan_id, keys[s])
+        entry = entries[s]
         fail = cache.failure(s, row.scan_id)
         if latest and fail and entry is not None:  # a failure newer than the output wins
             fail = fail if fail.get("time", 0) > (entry.path / "meta.json").stat().st_mtime else None
@@ -87,7 +88,7 @@ def collect_scan(cfg, manifest, cache: Cache, row, stages: list[str], latest: bo
         elif upstream_bad:
             info.status[s] = "blocked"
         else:
-            info.status[s] = "stale" if latest_entry(cache, s, row.scan_id) else "missing"
+            info.status[s] = "stale" if cache.latest(s, row.scan_id) else "missing"
     _read_unit(info)
     _judge(info, cfg)
     return info

@@ -156,7 +156,7 @@ def _err(code: str, scan_id: str, path: Path, what: str, hint: str) -> InputErro
     return InputError(code, f"scan {scan_id!r}: {what} ({path})", hint)
 
 
-def load_scan(
+def read_scan(
     path: str | Path,
     *,
     scan_id: str | None = None,
@@ -376,7 +376,7 @@ def path_inside(path: Path, root: Path) -> bool:
 # TextureFile), plus the manifest's texture. ``scan_inputs`` finds that set without parsing
 # the geometry: it runs trimesh's own reference-finding code (the OBJ's first ``mtllib``,
 # ``parse_mtl``, the PLY header parser; the glTF URIs) against a recording resolver, and
-# ``load_scan`` then serves trimesh only the files of that set (so the key can never miss a
+# ``read_scan`` then serves trimesh only the files of that set (so the key can never miss a
 # file the load read). The set, each file's sha256 and its stat are memoised per process;
 # a memo entry is reused while every file's (inode, size, mtime, ctime) is unchanged and
 # every name probed but absent is still absent.
@@ -597,7 +597,7 @@ def scan_inputs(
     *,
     scan_id: str | None = None,
 ) -> ScanInputs:
-    """Every file :func:`load_scan` reads for this mesh (module comment above), with their
+    """Every file :func:`read_scan` reads for this mesh (module comment above), with their
     sha256; memoised while none of them changes. Never opens a file outside
     ``allowed_root`` (default: the mesh's folder). E101 when the mesh is missing."""
     mesh = Path(mesh_path)

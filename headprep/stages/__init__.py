@@ -1,22 +1,103 @@
-"""Pipeline stages, in order. Each module exports Config, Output, STAGE_VERSION, run, SPEC."""
+"""The stage registry: the one place a stage is named.
 
+:data:`STAGES` lists the stages in order with what the command line and the runner need to
+know before the stage's module is imported (name, CLI help, upstream stages, FLAME use,
+which mesh it gets); the module ``headprep.stages.<config_key>`` supplies ``Config``,
+``Output``, ``STAGE_VERSION`` and ``run`` (:mod:`headprep.stages.base`). From this table come
+the per-stage commands (:mod:`headprep.cli`), the ``PipelineConfig`` sections
+(:mod:`headprep.pipeline.config`) and the :class:`~headprep.stages.base.StageSpec` the runner
+drives (:func:`get_spec`). Importing this package imports no stage (``headprep --help``
+stays fast).
+"""
+
+import functools
 import importlib
+from dataclasses import dataclass
 
-STAGE_ORDER = ("clean", "render", "landmarks", "fit-flame", "sample", "skin-targets")
-_MODULES = {
-    "clean": "headprep.stages.clean",
-    "render": "headprep.stages.render",
-    "landmarks": "headprep.stages.landmarks",
-    "fit-flame": "headprep.stages.fit_flame",
-    "sample": "headprep.stages.sample",
-    "skin-targets": "headprep.stages.skin_targets",
-}
+
+@dataclass(frozen=True)
+class Stage:
+    """A registry row."""
+
+    name: str  # CLI command, e.g. "fit-flame"
+    help: str  # the command's help line
+    upstream: tuple[str, ...] = ()  # stages whose outputs `run` reads
+    needs_flame: bool = False
+    scan: str = "working"  # which mesh `run` gets (StageSpec.scan)
+    implicit: bool = False  # run before a requested stage that depends on it (clean)
+
+    @property
+    def config_key(self) -> str:
+        """Its PipelineConfig section / TOML table (and module name), e.g. "fit_flame"."""
+        return self.name.replace("-", "_")
+
+
+STAGES = (
+    Stage(
+        "clean",
+        "Repair each scan (pymeshlab); a decimated working copy above clean.face_budget.",
+        scan="raw",
+        implicit=True,
+    ),
+    # render's key holds clean's; the runner passes it clean's working copy
+    Stage(
+        "render",
+        "Render each scan: RGB (lit, unlit), depth, mask per view (normals, face ids: render.keep).",
+        ("clean",),
+    ),
+    Stage(
+        "landmarks",
+        "dlib 68 landmarks on every view, lifted to exact 3D surface points and fused.",
+        ("render",),
+    ),
+    Stage(
+        "fit-flame",
+        "Similarity alignment, then the FLAME shape 100 / expression 50 / pose 15 fit.",
+        ("landmarks",),
+        needs_flame=True,
+    ),
+    Stage(
+        "sample",
+        "Occupancy, surface colour/normal samples and 9 training views (training frame).",
+        ("fit-flame",),
+        needs_flame=True,
+        scan="full",
+    ),
+    Stage(
+        "skin-targets",
+        "Nearest fitted-FLAME surface point of every sample (skinning targets).",
+        ("sample", "fit-flame"),
+        needs_flame=True,
+        scan="full",
+    ),
+)
+STAGE_ORDER = tuple(s.name for s in STAGES)
+_ROWS = {s.name: s for s in STAGES}
 
 
 def get_spec(name: str):
-    """The StageSpec of a stage, or None while the stage is not built yet."""
-    module = importlib.import_module(_MODULES[name])
-    return getattr(module, "SPEC", None)
+    """The StageSpec of a stage (its module imported), or None for a name not registered."""
+    return _spec(name) if name in _ROWS else None
+
+
+@functools.cache
+def _spec(name: str):
+    from headprep.stages.base import StageSpec
+
+    row = _ROWS[name]
+    module = importlib.import_module(f"headprep.stages.{row.config_key}")
+    return StageSpec(
+        row.name,
+        row.config_key,
+        module.STAGE_VERSION,
+        row.upstream,
+        row.needs_flame,
+        module.Output,
+        module.run,
+        scan=row.scan,
+        implicit=row.implicit,
+        config_cls=module.Config,
+    )
 
 
 def built_stages() -> list[str]:

@@ -1,10 +1,12 @@
 """The stage protocol the runner drives.
 
-A stage module exports ``Config`` (pydantic, ``extra="forbid"``), ``Output`` (a frozen
-dataclass with ``save(dir)`` / ``load(dir)``), ``STAGE_VERSION`` and a pure per-scan
-``run(cfg, inputs, scan, *, rng, flame) -> Output``, and registers a :class:`StageSpec` as
-``SPEC``. ``inputs`` maps each upstream stage name to its loaded ``Output``. A stage knows
-nothing of the cache, the CLI or the console.
+A stage module exports ``Config`` (a :class:`~headprep.config_base.StageConfig`),
+``Output`` (a frozen dataclass on :class:`~headprep.stages.output_io.StageOutput`: ``save(dir)``
+/ ``load(dir)``, shapes checked), ``STAGE_VERSION`` and a pure per-scan
+``run(cfg, inputs, scan, *, rng, flame) -> Output``; the registry
+(:mod:`headprep.stages`) names it and turns it into a :class:`StageSpec`. ``inputs`` maps
+each upstream stage name to its loaded ``Output``. A stage knows nothing of the cache, the
+CLI or the console.
 """
 
 from __future__ import annotations
@@ -12,37 +14,11 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from pydantic import BaseModel, ConfigDict
-
-
-class StageConfig(BaseModel):
-    """Base for stage configs: unknown keys are errors; fields with
-    ``json_schema_extra={"cache": False}`` are left out of cache keys."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    def semantic_dict(self) -> dict:
-        out = {}
-        for name, finfo in type(self).model_fields.items():
-            extra = finfo.json_schema_extra or {}
-            if isinstance(extra, dict) and extra.get("cache") is False:
-                continue
-            value = getattr(self, name)
-            out[name] = value.semantic_dict() if isinstance(value, StageConfig) else _plain(value)
-        return out
-
-
-def _plain(v):
-    if isinstance(v, BaseModel):
-        return v.model_dump(mode="json")
-    if isinstance(v, tuple | list):
-        return [_plain(x) for x in v]
-    return v
-
 
 @dataclass(frozen=True)
 class StageSpec:
-    """Registry entry of a stage."""
+    """A stage as the runner drives it (:func:`headprep.stages.get_spec` builds it from the
+    registry and the stage's module)."""
 
     name: str  # CLI name, e.g. "fit-flame"
     config_key: str  # PipelineConfig field, e.g. "fit_flame"
@@ -56,3 +32,4 @@ class StageSpec:
     # cleaned scan: sample, skin-targets) or "raw" (the manifest's file: clean itself)
     scan: str = "working"
     implicit: bool = False  # run before a requested stage that depends on it (clean)
+    config_cls: type | None = None  # the stage's Config: its PipelineConfig section

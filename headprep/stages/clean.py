@@ -45,20 +45,19 @@ from __future__ import annotations
 import dataclasses
 import logging
 from dataclasses import dataclass
-from pathlib import Path
 from typing import ClassVar
 
 import numpy as np
 from pydantic import Field
 
-from headprep.artifacts import read_json, write_json
+from headprep.config_base import StageConfig
 from headprep.errors import ContractError, StageError
 from headprep.geometry import mesh_repair as mr
 from headprep.scan.load import Scan
 from headprep.scan.units import UNIT_TO_M
 from headprep.stages import clean_meshlab as pm
-from headprep.stages.base import StageConfig, StageSpec
 from headprep.stages.clean_meshlab import Mesh
+from headprep.stages.output_io import MeshFile, StageOutput
 
 LOG = logging.getLogger("headprep")
 STAGE_VERSION = 1
@@ -117,11 +116,25 @@ class Config(StageConfig):
     )
 
 
+# the counts the summary line names one by one (then components and holes)
+QA_LABELS = (
+    ("duplicate_vertices", "duplicate vertices merged"),
+    ("unreferenced_vertices", "unreferenced vertices dropped"),
+    ("zero_area_faces", "zero-area faces dropped"),
+    ("duplicate_faces", "duplicate faces dropped"),
+    ("non_manifold_faces", "non-manifold faces removed"),
+    ("non_manifold_vertices", "non-manifold vertices split"),
+)
+
+
 @dataclass(frozen=True)
-class Output:
+class Output(StageOutput):
     """What ``clean`` did to one scan, and the meshes it made."""
 
+    STAGE: ClassVar[str] = "clean"
     VERSION: ClassVar[int] = 1
+    SIDECARS: ClassVar[dict] = {"mesh": MeshFile(Mesh), "working": MeshFile(Mesh)}
+
     scan_id: str
     changed: bool  # the full-resolution mesh differs from the raw scan (mesh is stored)
     counts: dict  # COUNTS -> int
@@ -136,28 +149,17 @@ class Output:
     working: Mesh | None = None  # the decimated working copy above the budget
     warnings: tuple[str, ...] = ()
 
-    def __post_init__(self) -> None:
+    def check(self) -> None:
         if set(self.counts) != set(COUNTS) or any(int(v) < 0 for v in self.counts.values()):
-            raise ContractError(f"[E301] clean.Output.counts of scan {self.scan_id!r}: expected {COUNTS}")
+            raise ContractError(f"clean.Output.counts of scan {self.scan_id!r}: expected {COUNTS}")
         if self.changed != (self.mesh is not None):
-            raise ContractError(f"[E301] clean.Output of scan {self.scan_id!r}: mesh stored iff changed")
+            raise ContractError(f"clean.Output of scan {self.scan_id!r}: mesh stored iff changed")
 
     @property
     def qa_line(self) -> str:
         """One line of what changed, for the run summary and ``headprep status``."""
         c = self.counts
-        parts = [
-            f"{c[k]} {label}"
-            for k, label in (
-                ("duplicate_vertices", "duplicate vertices merged"),
-                ("unreferenced_vertices", "unreferenced vertices dropped"),
-                ("zero_area_faces", "zero-area faces dropped"),
-                ("duplicate_faces", "duplicate faces dropped"),
-                ("non_manifold_faces", "non-manifold faces removed"),
-                ("non_manifold_vertices", "non-manifold vertices split"),
-            )
-            if c[k]
-        ]
+        parts = [f"{c[k]} {label}" for k, label in QA_LABELS if c[k]]
         if c["components_removed"]:
             parts.append(
                 f"{c['components_removed']} components dropped ({c['component_faces_removed']} faces)"
@@ -170,36 +172,9 @@ class Output:
             text += f", working copy {self.n_faces_working:,}"
         return text
 
-    def save(self, dir: Path) -> None:
-        """``output.json`` and, when made, ``mesh.npz`` / ``working.npz``."""
-        dir = Path(dir)
-        for name, m in (("mesh", self.mesh), ("working", self.working)):
-            if m is not None:
-                m.save(dir / f"{name}.npz")
-        meta = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-        meta.update(
-            mesh=self.mesh is not None,
-            working=self.working is not None,
-            qa_line=self.qa_line,
-            version=self.VERSION,
-            warnings=list(self.warnings),
-        )
-        write_json(dir / "output.json", meta)
-
-    @classmethod
-    def load(cls, dir: Path) -> Output:
-        dir = Path(dir)
-        meta = read_json(dir / "output.json")
-        if meta.pop("version", None) != cls.VERSION:
-            raise ContractError(
-                f"[E301] clean Output in {dir}: unknown version", "rerun 'headprep clean --force'"
-            )
-        meta.pop("qa_line", None)
-        for name in ("mesh", "working"):
-            meta[name] = Mesh.load(dir / f"{name}.npz") if meta[name] else None
-        meta["components"] = tuple(meta["components"])
-        meta["warnings"] = tuple(meta["warnings"])
-        return cls(**meta)
+    def encode(self, arrays: dict, meta: dict) -> None:
+        """output.json also says which meshes are stored and the summary line."""
+        meta.update(mesh=self.mesh is not None, working=self.working is not None, qa_line=self.qa_line)
 
 
 def scan_for(raw: Scan, out: Output | None, kind: str) -> Scan:
@@ -332,16 +307,3 @@ def _one_head(kept: list, vertices: np.ndarray, cfg: Config, scan: Scan) -> None
         "split the file into one head per file (one manifest row each); if both parts belong to "
         f"this scan, raise clean.second_head_ratio above {areas[second] / areas[first]:.2f}",
     )
-
-
-SPEC = StageSpec(
-    name="clean",
-    config_key="clean",
-    version=STAGE_VERSION,
-    upstream=(),
-    needs_flame=False,
-    output_cls=Output,
-    run=run,
-    scan="raw",
-    implicit=True,
-)

@@ -11,23 +11,32 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
+from jaxtyping import Float, Integer
 
 from headprep.artifacts import load_npz, save_npz
 from headprep.errors import StageError
 from headprep.geometry import mesh_repair as mr
 from headprep.scan.load import Scan
+from headprep.stages.output_io import check_arrays
 
 
 @dataclass(frozen=True)
 class Mesh:
-    """A triangle mesh in the Scan's form (per-vertex uv), scan frame and units."""
+    """A triangle mesh in the Scan's form (per-vertex uv), scan frame and units (the meshes
+    of a clean Output: shapes checked when made or loaded)."""
 
-    vertices: np.ndarray  # (N, 3) float64
-    faces: np.ndarray  # (F, 3) int64
-    uv: np.ndarray | None = None  # (N, 2) float64
-    vertex_colors: np.ndarray | None = None  # (N, 3) float64 in [0, 1]
+    STAGE: ClassVar[str] = "clean"
+
+    vertices: Float[np.ndarray, "n 3"]  # float64
+    faces: Integer[np.ndarray, "f 3"]  # int64
+    uv: Float[np.ndarray, "n 2"] | None = None  # float64
+    vertex_colors: Float[np.ndarray, "n 3"] | None = None  # float64 in [0, 1]
+
+    def __post_init__(self) -> None:
+        check_arrays(self)
 
     def save(self, path: Path) -> None:
         arrays = {"vertices": self.vertices, "faces": self.faces.astype(np.int32)}

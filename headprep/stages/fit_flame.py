@@ -34,17 +34,19 @@ Error codes:
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Annotated, ClassVar, Literal
 
 import numpy as np
+from jaxtyping import Float, Integer, UInt8
 from pydantic import Field
 
-from headprep.artifacts import load_npz, read_json, save_npz, write_json
+from headprep.config_base import StageConfig
 from headprep.errors import ContractError, StageError
+from headprep.fit.result import FitResult
 from headprep.geometry.frames import apply
-from headprep.stages.base import StageConfig, StageSpec
+from headprep.stages.output_io import Png, StageOutput
 
 LOG = logging.getLogger("headprep")
 STAGE_VERSION = 2  # 2: artifact.npz deflated (same arrays)
@@ -136,29 +138,6 @@ class Config(StageConfig):
     qa_size: int = _f(256, "QA panel side in pixels (0: no QA image)", ge=0, le=4096)
 
 
-ARRAY_FIELDS = (
-    "betas",
-    "expression",
-    "global_orient",
-    "neck_pose",
-    "jaw_pose",
-    "leye_pose",
-    "reye_pose",
-    "transl",
-    "T_scan_to_flame",
-    "vertices",
-    "faces",
-    "lmk_residual_mm",
-)
-SCALAR_FIELDS = (
-    "scale",
-    "lmk_rms_mm",
-    "s2m_median_mm",
-    "s2m_p90_mm",
-    "face_coverage",
-    "unit_source",
-    "plausible",
-)
 FRAMES = {
     "T_scan_to_flame": "scan frame (scan units) -> FLAME frame (metres): "
     "FlameLayer(params).vertices ~ apply(T_scan_to_flame, scan points)",
@@ -167,26 +146,33 @@ FRAMES = {
     "fitted_scan.ply": "scan frame, scan units (float32)",
     "errors": "millimetres of the FLAME frame (metric when the scan unit is known)",
 }
+POSE_FIELDS = ("global_orient", "neck_pose", "jaw_pose", "leye_pose", "reye_pose", "transl")
 
 
 @dataclass(frozen=True)
-class Output:
+class Output(StageOutput):
     """A FLAME fit of one scan. FLAME parameters live in the FLAME frame (metres, radians)."""
 
+    STAGE: ClassVar[str] = "fit-flame"
     VERSION: ClassVar[int] = 1
-    betas: np.ndarray  # (n_shape,) float64 identity coefficients, standard-deviation units
-    expression: np.ndarray  # (n_expr,) float64 expression coefficients
-    global_orient: np.ndarray  # (3,) axis-angle about the root joint J0, radians
-    neck_pose: np.ndarray  # (3,) axis-angle, radians
-    jaw_pose: np.ndarray  # (3,) axis-angle, radians
-    leye_pose: np.ndarray  # (3,) subject's left eye, radians
-    reye_pose: np.ndarray  # (3,) subject's right eye, radians
-    transl: np.ndarray  # (3,) metres, FLAME frame, added after skinning
+    # qa_fit.png at zlib's default level (6), as it has always been written
+    SIDECARS: ClassVar[dict] = {"qa_image": Png("qa_fit.png", level=6)}
+    # deflated (issue 16): the FLAME faces and float64 arrays shrink to a third, exactly
+    NPZ: ClassVar[dict] = {"compress": True}
+
+    betas: Float[np.ndarray, " n_shape"]  # float64 identity coefficients, standard-deviation units
+    expression: Float[np.ndarray, " n_expr"]  # float64 expression coefficients
+    global_orient: Float[np.ndarray, " 3"]  # axis-angle about the root joint J0, radians
+    neck_pose: Float[np.ndarray, " 3"]  # axis-angle, radians
+    jaw_pose: Float[np.ndarray, " 3"]  # axis-angle, radians
+    leye_pose: Float[np.ndarray, " 3"]  # subject's left eye, radians
+    reye_pose: Float[np.ndarray, " 3"]  # subject's right eye, radians
+    transl: Float[np.ndarray, " 3"]  # metres, FLAME frame, added after skinning
     scale: float  # FLAME metres per scan unit: T_scan_to_flame[:3, :3] = scale * R
-    T_scan_to_flame: np.ndarray  # (4, 4) similarity, scan frame (scan units) -> FLAME frame (metres)
-    vertices: np.ndarray  # (V, 3) fitted FLAME mesh, FLAME frame, metres
-    faces: np.ndarray  # (F, 3) int64 FLAME triangles
-    lmk_residual_mm: np.ndarray  # (68,) fitted-to-lifted landmark distance, mm (NaN: not used)
+    T_scan_to_flame: Float[np.ndarray, "4 4"]  # similarity, scan frame (scan units) -> FLAME frame (metres)
+    vertices: Float[np.ndarray, "nv 3"]  # fitted FLAME mesh, FLAME frame, metres
+    faces: Integer[np.ndarray, "f 3"]  # int64 FLAME triangles
+    lmk_residual_mm: Float[np.ndarray, " 68"]  # fitted-to-lifted landmark distance, mm (NaN: not used)
     lmk_rms_mm: float  # RMS over the landmarks used by the fit, mm
     s2m_median_mm: float  # scan-to-model median on the FLAME face region, gated scan samples, mm
     s2m_p90_mm: float  # ... 90th percentile, mm
@@ -195,41 +181,27 @@ class Output:
     unit_source: str  # "declared", "corrected:<unit>" or "estimated": where the scale came from
     flags: tuple[str, ...]  # problems found (bounds exceeded, unit corrected, ...)
     plausible: bool  # no flag that marks the fit as untrustworthy
-    qa_image: np.ndarray | None = None  # (H, W, 3) uint8 QA picture or None
+    qa_image: UInt8[np.ndarray, "h w 3"] | None = None  # QA picture or None
     scan_unit: str = ""  # the scan's unit as the landmarks stage found it ("" = not recorded)
     m_per_unit: float = float("nan")  # metres per scan unit of that unit (NaN = not recorded)
 
-    def __post_init__(self) -> None:
+    def check(self) -> None:
         def bad(what: str) -> ContractError:
             return ContractError(f"fit-flame Output.{what}", "this is a bug in fit-flame; report it")
 
-        for name in ("global_orient", "neck_pose", "jaw_pose", "leye_pose", "reye_pose", "transl"):
-            if np.shape(getattr(self, name)) != (3,):
-                raise bad(f"{name}: expected shape (3,), got {np.shape(getattr(self, name))}")
-        if np.ndim(self.betas) != 1 or np.ndim(self.expression) != 1:
-            raise bad("betas / expression: expected 1-D arrays")
-        if np.shape(self.T_scan_to_flame) != (4, 4):
-            raise bad("T_scan_to_flame: expected (4, 4)")
         T = np.asarray(self.T_scan_to_flame)
         R = T[:3, :3] / self.scale if self.scale > 0 else T[:3, :3] * np.nan
         if not (
             self.scale > 0 and np.allclose(R @ R.T, np.eye(3), atol=1e-8) and np.allclose(T[3], [0, 0, 0, 1])
         ):
             raise bad("T_scan_to_flame: expected a similarity whose scale equals `scale`")
-        v = np.asarray(self.vertices)
-        if v.ndim != 2 or v.shape[1] != 3 or np.shape(self.faces)[1:] != (3,):
-            raise bad("vertices / faces: expected (V, 3) and (F, 3)")
-        if int(np.max(self.faces)) >= len(v):
+        if int(np.max(self.faces)) >= len(self.vertices):
             raise bad("faces: index past the vertices")
-        if np.shape(self.lmk_residual_mm) != (68,):
-            raise bad("lmk_residual_mm: expected (68,)")
-        for name in ARRAY_FIELDS[:-3] + ("vertices",):
+        for name in ("betas", "expression", *POSE_FIELDS, "T_scan_to_flame", "vertices"):
             if not np.isfinite(getattr(self, name)).all():
                 raise bad(f"{name}: non-finite values")
         if not all(isinstance(f, str) for f in self.flags):
             raise bad("flags: expected a tuple of strings")
-        if self.qa_image is not None and (self.qa_image.dtype != np.uint8 or self.qa_image.ndim != 3):
-            raise bad("qa_image: expected (H, W, 3) uint8")
 
     def params(self):
         """The fit as :class:`~headprep.flame.model.FlameParams` (batch 1, float64)."""
@@ -238,73 +210,55 @@ class Output:
         from headprep.flame.model import FlameParams
 
         t = lambda a: torch.as_tensor(np.array(a, dtype=np.float64))[None]  # noqa: E731 (copy: read-only npz)
-        return FlameParams(
-            t(self.betas),
-            t(self.expression),
-            t(self.global_orient),
-            t(self.neck_pose),
-            t(self.jaw_pose),
-            t(self.leye_pose),
-            t(self.reye_pose),
-            t(self.transl),
-        )
+        return FlameParams(t(self.betas), t(self.expression), *(t(getattr(self, k)) for k in POSE_FIELDS))
 
     def vertices_in_scan(self) -> np.ndarray:
         """(V, 3) fitted mesh in the scan frame (scan units)."""
         return apply(np.linalg.inv(self.T_scan_to_flame), self.vertices)
 
-    def save(self, dir: Path) -> None:
-        """Write ``artifact.npz``, ``output.json``, the two PLYs and ``qa_fit.png`` into ``dir``."""
+    def encode(self, arrays: dict, meta: dict) -> None:
+        meta.update(frames=FRAMES, m_per_unit=self.m_per_unit if np.isfinite(self.m_per_unit) else None)
+
+    @classmethod
+    def decode(cls, arrays: dict, meta: dict, version: int) -> None:
+        if meta.get("m_per_unit") is None:
+            meta["m_per_unit"] = float("nan")
+
+    def write_extras(self, dir: Path) -> None:
+        """``fitted_flame.ply`` and ``fitted_scan.ply`` (float32 viewing copies)."""
         import trimesh
 
-        dir = Path(dir)
-        # deflated (issue 16): the FLAME faces and float64 arrays shrink to a third, exactly
-        save_npz(dir / "artifact.npz", {k: np.asarray(getattr(self, k)) for k in ARRAY_FIELDS}, compress=True)
-        meta = {k: getattr(self, k) for k in SCALAR_FIELDS}
-        meta.update(
-            flags=list(self.flags),
-            iterations=list(self.iterations),
-            version=self.VERSION,
-            frames=FRAMES,
-            scan_unit=self.scan_unit,
-            m_per_unit=self.m_per_unit if np.isfinite(self.m_per_unit) else None,
-        )
-        write_json(dir / "output.json", meta)
         for name, verts in (
             ("fitted_flame.ply", self.vertices),
             ("fitted_scan.ply", self.vertices_in_scan()),
         ):
             mesh = trimesh.Trimesh(verts, self.faces, process=False)
             (dir / name).write_bytes(trimesh.exchange.ply.export_ply(mesh, encoding="binary"))
-        if self.qa_image is not None:
-            from PIL import Image
 
-            Image.fromarray(self.qa_image).save(dir / "qa_fit.png")
 
-    @classmethod
-    def load(cls, dir: Path) -> Output:
-        dir = Path(dir)
-        arrays = load_npz(dir / "artifact.npz")
-        meta = read_json(dir / "output.json")
-        qa = None
-        if (dir / "qa_fit.png").is_file():
-            from PIL import Image
-
-            qa = np.asarray(Image.open(dir / "qa_fit.png").convert("RGB"), dtype=np.uint8)
-        return cls(
-            **{k: arrays[k] for k in ARRAY_FIELDS},
-            **{k: meta[k] for k in SCALAR_FIELDS},
-            flags=tuple(meta["flags"]),
-            iterations=tuple(meta["iterations"]),
-            qa_image=qa,
-            scan_unit=meta.get("scan_unit", ""),
-            m_per_unit=float("nan") if meta.get("m_per_unit") is None else float(meta["m_per_unit"]),
-        )
+def output_of(fit: FitResult) -> Output:
+    """The stage's Output of a fit the library returned (its own or an imported one)."""
+    errors = {f.name: getattr(fit.errors, f.name) for f in fields(fit.errors)}
+    return Output(
+        **fit.params,
+        **errors,
+        scale=fit.scale,
+        T_scan_to_flame=fit.T_scan_to_flame,
+        vertices=fit.vertices,
+        faces=fit.faces,
+        iterations=fit.iterations,
+        unit_source=fit.unit_source,
+        flags=fit.flags,
+        plausible=fit.plausible,
+        qa_image=fit.qa_image,
+        scan_unit=fit.scan_unit,
+        m_per_unit=fit.m_per_unit,
+    )
 
 
 def run(cfg: Config, inputs: dict[str, object], scan, *, rng: np.random.Generator, flame=None) -> Output:
     """Fit FLAME to one scan. See the module docstring; raises StageError E621-E625."""
-    from headprep.fit.pipeline import fit_scan
+    from headprep.fit.pipeline import fit_flame_to_scan  # torch and igl: only where a fit runs
 
     if flame is None:
         raise StageError(
@@ -315,15 +269,4 @@ def run(cfg: Config, inputs: dict[str, object], scan, *, rng: np.random.Generato
     lm = inputs["landmarks"]
     if getattr(lm, "unit_choice", None) is not None:  # the unit the landmarks stage found
         scan = scan.with_unit(lm.unit_choice)
-    return fit_scan(cfg, scan, lm.lmk3d, lm.valid, lm.spread, flame, rng)
-
-
-SPEC = StageSpec(
-    name="fit-flame",
-    config_key="fit_flame",
-    version=STAGE_VERSION,
-    upstream=("landmarks",),
-    needs_flame=True,
-    output_cls=Output,
-    run=run,
-)
+    return output_of(fit_flame_to_scan(cfg, scan, lm.lmk3d, lm.valid, lm.spread, flame, rng))

@@ -27,22 +27,22 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
-from pathlib import Path
-from typing import ClassVar, Literal
+from typing import Annotated, ClassVar, Literal
 
 import numpy as np
+from jaxtyping import Bool, Float64, Int64, UInt8
 from pydantic import Field
 
-from headprep.artifacts import load_npz, read_json, save_npz, write_json
+from headprep.config_base import StageConfig
 from headprep.errors import ContractError, StageError
 from headprep.geometry.cameras import project
 from headprep.geometry.raycast import MeshRaycaster
 from headprep.imaging import face2d
-from headprep.imaging.qa import CYAN, GREEN, RED, YELLOW, contact_sheet, draw_points, read_png, write_png
+from headprep.imaging.qa import CYAN, GREEN, RED, YELLOW, contact_sheet, draw_points
 from headprep.scan import units
 from headprep.scan.load import UNIT_TO_M, Scan
 from headprep.stages import lift
-from headprep.stages.base import StageConfig, StageSpec
+from headprep.stages.output_io import Png, StageOutput
 
 LOG = logging.getLogger("headprep")
 STAGE_VERSION = 2  # 2: the unit is found here
@@ -50,6 +50,9 @@ N_LMK = 68
 INNER = np.arange(17, 68)  # iBUG inner points (brows, nose, eyes, mouth)
 ORANGE = (240, 150, 30)
 QA_TILE = 320  # px per view in qa_landmarks.png
+
+
+_FacingAngle = Annotated[float, Field(gt=0.0, le=90.0)]  # degrees between a view ray and the surface normal
 
 
 class Config(StageConfig):
@@ -61,11 +64,8 @@ class Config(StageConfig):
         "auto", description="render used for detection; auto = unlit if the scan has colours, else lit"
     )
     subpixel: int = Field(4, ge=1, le=8, description="crop upsampling for sub-pixel landmark positions")
-    max_angle_deg: float = Field(
-        75.0,
-        gt=0.0,
-        le=90.0,
-        description="a lift counts only where the surface faces the camera within this angle",
+    max_angle_deg: _FacingAngle = Field(
+        75.0, description="a lift counts only where the surface faces the camera within this angle"
     )
     outlier_k: float = Field(
         3.0, gt=0.0, description="outlier if farther than k x median distance to the median"
@@ -85,26 +85,30 @@ class Config(StageConfig):
 
 
 @dataclass(frozen=True)
-class Output:
+class Output(StageOutput):
     """68 landmarks of one scan: per-view 2D detections and the fused 3D points."""
 
+    STAGE: ClassVar[str] = "landmarks"
     VERSION: ClassVar[int] = 2
+    READS: ClassVar[tuple[int, ...]] = (1,)  # 1: written before the unit was found here
+    SIDECARS: ClassVar[dict] = {"qa_sheet": Png("qa_landmarks.png")}
+
     scan_id: str
     unit: str  # the scan's unit as found (units.UnitChoice.unit); every length below is in it
     view_names: tuple[str, ...]  # V view names (from render)
-    score: np.ndarray  # (V,) float64 dlib detector score of the kept box, NaN = no face
-    detected: np.ndarray  # (V,) bool
-    box: np.ndarray  # (V, 4) int64 face box (left, top, right, bottom) px, 0 = none
-    pts2d: np.ndarray  # (V, 68, 2) float64 iBUG points (u, v) px, pixel centres at integers; NaN = none
-    lift_ok: np.ndarray  # (V, 68) bool: ray hit the mesh facing the camera
-    lift_points: np.ndarray  # (V, 68, 3) float64 per-view lifts, scan frame, scan units; 0 = none
-    lmk3d: np.ndarray  # (68, 3) float64 fused surface points, scan frame, scan units; 0 = not valid
-    valid: np.ndarray  # (68,) bool
-    spread: np.ndarray  # (68,) float64 RMS distance of the inlier lifts to lmk3d, scan units
-    face_ids: np.ndarray  # (68,) int64 scan face of lmk3d, -1 = not valid
-    bary: np.ndarray  # (68, 3) float64 barycentrics of lmk3d on face_ids
-    used: np.ndarray  # (68, V) bool: views whose lift entered the fused point
-    qa_sheet: np.ndarray  # (H, W, 3) uint8 contact sheet (saved as qa_landmarks.png only)
+    score: Float64[np.ndarray, " v"]  # dlib detector score of the kept box, NaN = no face
+    detected: Bool[np.ndarray, " v"]
+    box: Int64[np.ndarray, "v 4"]  # face box (left, top, right, bottom) px, 0 = none
+    pts2d: Float64[np.ndarray, "v 68 2"]  # iBUG points (u, v) px, pixel centres at integers; NaN = none
+    lift_ok: Bool[np.ndarray, "v 68"]  # ray hit the mesh facing the camera
+    lift_points: Float64[np.ndarray, "v 68 3"]  # per-view lifts, scan frame, scan units; 0 = none
+    lmk3d: Float64[np.ndarray, "68 3"]  # fused surface points, scan frame, scan units; 0 = not valid
+    valid: Bool[np.ndarray, " 68"]
+    spread: Float64[np.ndarray, " 68"]  # RMS distance of the inlier lifts to lmk3d, scan units
+    face_ids: Int64[np.ndarray, " 68"]  # scan face of lmk3d, -1 = not valid
+    bary: Float64[np.ndarray, "68 3"]  # barycentrics of lmk3d on face_ids
+    used: Bool[np.ndarray, "68 v"]  # views whose lift entered the fused point
+    qa_sheet: UInt8[np.ndarray, "h w 3"]  # contact sheet (saved as qa_landmarks.png only)
     image_kind: str = "unlit"  # "lit" or "unlit": which render dlib saw
     warnings: tuple[str, ...] = ()
     m_per_unit: float = float("nan")  # metres per scan unit (NaN: only in hand-made outputs)
@@ -119,61 +123,23 @@ class Output:
             self.unit, float(m), self.unit_source, self.declared_unit or self.unit, self.unit_estimate
         )
 
-    _ARRAYS: ClassVar[tuple[str, ...]] = (
-        "score",
-        "detected",
-        "box",
-        "pts2d",
-        "lift_ok",
-        "lift_points",
-        "lmk3d",
-        "valid",
-        "spread",
-        "face_ids",
-        "bary",
-        "used",
-    )
-
-    def __post_init__(self) -> None:
-        v = len(self.view_names)
-        want = {
-            "score": (np.float64, (v,)),
-            "detected": (np.bool_, (v,)),
-            "box": (np.int64, (v, 4)),
-            "pts2d": (np.float64, (v, N_LMK, 2)),
-            "lift_ok": (np.bool_, (v, N_LMK)),
-            "lift_points": (np.float64, (v, N_LMK, 3)),
-            "lmk3d": (np.float64, (N_LMK, 3)),
-            "valid": (np.bool_, (N_LMK,)),
-            "spread": (np.float64, (N_LMK,)),
-            "face_ids": (np.int64, (N_LMK,)),
-            "bary": (np.float64, (N_LMK, 3)),
-            "used": (np.bool_, (N_LMK, v)),
-        }
-        for name, (dtype, shape) in want.items():
-            arr = getattr(self, name)
-            if arr.dtype != dtype or arr.shape != shape:
-                raise ContractError(
-                    f"[E301] landmarks.Output.{name} of scan {self.scan_id!r}: expected "
-                    f"{np.dtype(dtype)} {shape}, got {arr.dtype} {arr.shape}"
-                )
-        if self.qa_sheet.dtype != np.uint8 or self.qa_sheet.ndim != 3:
+    def check(self) -> None:
+        if len(self.view_names) != len(self.score):
             raise ContractError(
-                f"[E301] landmarks.Output.qa_sheet of scan {self.scan_id!r}: expected uint8 HxWx3"
+                f"landmarks.Output.view_names of scan {self.scan_id!r}: {len(self.view_names)} names "
+                f"for {len(self.score)} views"
             )
         if not self.detected.any() or not self.valid.any():
-            raise ContractError(
-                f"[E301] landmarks.Output of scan {self.scan_id!r}: no detection / no valid point"
-            )
+            raise ContractError(f"landmarks.Output of scan {self.scan_id!r}: no detection / no valid point")
         if (self.face_ids[self.valid] < 0).any() or (self.face_ids[~self.valid] != -1).any():
             raise ContractError(
-                f"[E301] landmarks.Output.face_ids of scan {self.scan_id!r}: inconsistent with valid"
+                f"landmarks.Output.face_ids of scan {self.scan_id!r}: inconsistent with valid"
             )
         b = self.bary[self.valid]
         if (b < -1e-6).any() or np.abs(b.sum(1) - 1.0).max() > 1e-6:
-            raise ContractError(f"[E301] landmarks.Output.bary of scan {self.scan_id!r}: not barycentric")
+            raise ContractError(f"landmarks.Output.bary of scan {self.scan_id!r}: not barycentric")
         if not np.isfinite(self.lmk3d).all() or not np.isfinite(self.pts2d[self.detected]).all():
-            raise ContractError(f"[E301] landmarks.Output of scan {self.scan_id!r}: non-finite points")
+            raise ContractError(f"landmarks.Output of scan {self.scan_id!r}: non-finite points")
 
     @property
     def inter_ocular(self) -> float:
@@ -182,55 +148,35 @@ class Output:
             return float("nan")
         return float(np.linalg.norm(self.lmk3d[36] - self.lmk3d[45]))
 
-    def save(self, dir: Path) -> None:
-        """Write ``artifact.npz``, ``output.json`` and ``qa_landmarks.png`` into ``dir``."""
-        dir = Path(dir)
-        save_npz(dir / "artifact.npz", {k: getattr(self, k) for k in self._ARRAYS})
-        write_json(
-            dir / "output.json",
-            {
-                "scan_id": self.scan_id,
-                "unit": self.unit,
-                "unit_choice": self.unit_choice.as_dict(),
-                "view_names": list(self.view_names),
-                "image_kind": self.image_kind,
-                "warnings": list(self.warnings),
-                "version": self.VERSION,
-                "n_detected": int(self.detected.sum()),
-                "n_valid": int(self.valid.sum()),
-                "inter_ocular": self.inter_ocular if np.isfinite(self.inter_ocular) else None,
-                "frames": {
-                    "lmk3d": "scan frame, scan units",
-                    "pts2d": "pixels (u, v), centres at integers",
-                    "order": "iBUG 68 (0-16 jaw, 17-67 inner)",
-                },
+    def encode(self, arrays: dict, meta: dict) -> None:
+        """The unit as one ``unit_choice`` record, counts and frames for people."""
+        for name in ("m_per_unit", "unit_source", "declared_unit", "unit_estimate"):
+            del meta[name]
+        meta.update(
+            unit_choice=self.unit_choice.as_dict(),
+            n_detected=int(self.detected.sum()),
+            n_valid=int(self.valid.sum()),
+            inter_ocular=self.inter_ocular if np.isfinite(self.inter_ocular) else None,
+            frames={
+                "lmk3d": "scan frame, scan units",
+                "pts2d": "pixels (u, v), centres at integers",
+                "order": "iBUG 68 (0-16 jaw, 17-67 inner)",
             },
         )
-        write_png(dir / "qa_landmarks.png", self.qa_sheet)
 
     @classmethod
-    def load(cls, dir: Path) -> Output:
-        dir = Path(dir)
-        arrays = load_npz(dir / "artifact.npz")
-        meta = read_json(dir / "output.json")
+    def decode(cls, arrays: dict, meta: dict, version: int) -> None:
         uc = meta.get("unit_choice") or {  # an entry written before the unit was found here
             "m_per_unit": UNIT_TO_M.get(meta["unit"], float("nan")),
             "source": "declared",
             "declared": meta["unit"],
             "estimate": None,
         }
-        return cls(
-            scan_id=meta["scan_id"],
-            unit=meta["unit"],
+        meta.update(
             m_per_unit=float(uc["m_per_unit"]),
             unit_source=uc["source"],
             declared_unit=uc["declared"],
             unit_estimate=float("nan") if uc["estimate"] is None else float(uc["estimate"]),
-            view_names=tuple(meta["view_names"]),
-            image_kind=meta["image_kind"],
-            warnings=tuple(meta["warnings"]),
-            qa_sheet=read_png(dir / "qa_landmarks.png"),
-            **{k: arrays[k] for k in cls._ARRAYS},
         )
 
 
@@ -404,14 +350,3 @@ def find_unit(scan: Scan, caster, rend, pts2d, detected, cfg: Config) -> units.U
         )
     LOG.info("landmarks %s: %s", scan.scan_id, choice.describe())
     return choice
-
-
-SPEC = StageSpec(
-    name="landmarks",
-    config_key="landmarks",
-    version=STAGE_VERSION,
-    upstream=("render",),
-    needs_flame=False,
-    output_cls=Output,
-    run=run,
-)

@@ -49,31 +49,25 @@ from pathlib import Path
 from typing import ClassVar, Literal
 
 import numpy as np
+from jaxtyping import Bool, Float16, Float32, Float64, Int32, UInt8
 from pydantic import Field
 
-from headprep.artifacts import (
-    load_npz,
-    pack_bool,
-    read_image_stack,
-    read_json,
-    save_npz,
-    unpack_bool,
-    write_image_stack,
-    write_json,
-)
+from headprep.artifacts import image_stack_file, pack_bool, unpack_bool
+from headprep.config_base import StageConfig
 from headprep.errors import ContractError, StageError
 from headprep.geometry import cameras
 from headprep.geometry.frames import axis_vector
 from headprep.imaging import backends as rb
 from headprep.imaging.qa import contact_sheet, write_png
 from headprep.scan.load import Scan
-from headprep.stages.base import StageConfig, StageSpec
+from headprep.stages.output_io import ImageStack, StageOutput
 
 LOG = logging.getLogger("headprep")
 STAGE_VERSION = 4  # 3: framing from the geometry, depth in scan units; 4: compact storage
 OPTIONAL = ("normal", "face_id", "bary")  # stored only when named in Config.keep
 QA_TILE = 160  # px per view in qa_render.png (the views themselves are in rgb_*.webp)
 AXES = ("+x", "-x", "+y", "-y", "+z", "-z")
+IMAGE_STACK_NOTE = "lossless WebP, views one under the other"
 HEAD_CAP_RATIO = 0.9  # the crown is the full head's width this far below the top (x width)
 
 
@@ -123,27 +117,31 @@ class Config(StageConfig):
 
 
 @dataclass(frozen=True)
-class Output:
+class Output(StageOutput):
     """Rendered views of one scan. V views, square images of S px."""
 
+    STAGE: ClassVar[str] = "render"
     VERSION: ClassVar[int] = 3
+    READS: ClassVar[tuple[int, ...]] = (2,)  # 2: every array as computed, inside artifact.npz
+    SIDECARS: ClassVar[dict] = {"rgb_lit": ImageStack("mask"), "rgb_unlit": ImageStack("mask")}
+
     scan_id: str
     unit: str  # the scan's unit ("mm", "cm", "m"): camera centres below are in it
-    rgb_lit: np.ndarray  # (V, S, S, 3) uint8, albedo under the camera head-light
-    rgb_unlit: np.ndarray  # (V, S, S, 3) uint8, albedo (texture / vertex colours / grey 0.7)
-    depth: (
-        np.ndarray
-    )  # (V, S, S) float32, camera-frame z in SCAN UNITS of the face_id/bary point, 0 = background
-    normal: np.ndarray | None  # (V, S, S, 3) float16 unit normals, scan frame, towards the camera;
+    rgb_lit: UInt8[np.ndarray, "v s s 3"]  # albedo under the camera head-light
+    rgb_unlit: UInt8[np.ndarray, "v s s 3"]  # albedo (texture / vertex colours / grey 0.7)
+    depth: Float32[
+        np.ndarray, "v s s"
+    ]  # camera-frame z in SCAN UNITS of the face_id/bary point, 0 = background
+    normal: Float16[np.ndarray, "v s s 3"] | None  # unit normals, scan frame, towards the camera;
     #   0 = none (None when loaded and not in Config.keep)
-    mask: np.ndarray  # (V, S, S) bool, pixel covered by the scan (pyrender: GL coverage; a few
+    mask: Bool[np.ndarray, "v s s"]  # pixel covered by the scan (pyrender: GL coverage; a few
     #   silhouette pixels there have face_id -1 and the raster depth)
-    face_id: np.ndarray | None  # (V, S, S) int32 scan face under the pixel centre, -1 = background
-    bary: np.ndarray | None  # (V, S, S, 3) float32 barycentrics of the pixel-centre hit on face_id
-    K: np.ndarray  # (V, 3, 3) float64 intrinsics, pixels, OpenCV (pixel centres at integers)
-    c2w: np.ndarray  # (V, 4, 4) float64 OpenCV camera-to-world, scan frame, scan units
-    yaw_deg: np.ndarray  # (V,) float64
-    pitch_deg: np.ndarray  # (V,) float64
+    face_id: Int32[np.ndarray, "v s s"] | None  # scan face under the pixel centre, -1 = background
+    bary: Float32[np.ndarray, "v s s 3"] | None  # barycentrics of the pixel-centre hit on face_id
+    K: Float64[np.ndarray, "v 3 3"]  # intrinsics, pixels, OpenCV (pixel centres at integers)
+    c2w: Float64[np.ndarray, "v 4 4"]  # OpenCV camera-to-world, scan frame, scan units
+    yaw_deg: Float64[np.ndarray, " v"]
+    pitch_deg: Float64[np.ndarray, " v"]
     view_names: tuple[str, ...]  # V names, e.g. "yaw-30", "yaw+0", "pitch+15"
     up: str  # scan axis that is up in the images, e.g. "+y"
     forward: str  # scan axis the face looks along, e.g. "+z"
@@ -157,113 +155,50 @@ class Output:
     compress: bool = False
     keep: tuple[str, ...] = ()  # optional arrays (OPTIONAL) that save() stores
 
-    _ARRAYS: ClassVar[tuple[str, ...]] = (
-        "rgb_lit",
-        "rgb_unlit",
-        "depth",
-        "normal",
-        "mask",
-        "face_id",
-        "bary",
-        "K",
-        "c2w",
-        "yaw_deg",
-        "pitch_deg",
-    )
-    _DTYPES: ClassVar[dict] = {
-        "rgb_lit": np.uint8,
-        "rgb_unlit": np.uint8,
-        "depth": np.float32,
-        "normal": np.float16,
-        "mask": np.bool_,
-        "face_id": np.int32,
-        "bary": np.float32,
-        "K": np.float64,
-        "c2w": np.float64,
-        "yaw_deg": np.float64,
-        "pitch_deg": np.float64,
-    }
-
-    def __post_init__(self) -> None:
-        v = len(self.view_names)
-        s = self.rgb_lit.shape[1] if self.rgb_lit.ndim == 4 else -1
-        shapes = {
-            "rgb_lit": (v, s, s, 3),
-            "rgb_unlit": (v, s, s, 3),
-            "depth": (v, s, s),
-            "normal": (v, s, s, 3),
-            "mask": (v, s, s),
-            "face_id": (v, s, s),
-            "bary": (v, s, s, 3),
-            "K": (v, 3, 3),
-            "c2w": (v, 4, 4),
-            "yaw_deg": (v,),
-            "pitch_deg": (v,),
-        }
-        for name in self._ARRAYS:
-            arr = getattr(self, name)
-            if arr is None and name in OPTIONAL:
-                continue
-            if arr is None or arr.dtype != self._DTYPES[name] or arr.shape != shapes[name]:
-                raise ContractError(
-                    f"[E301] render.Output.{name} of scan {self.scan_id!r}: expected "
-                    f"{np.dtype(self._DTYPES[name])} {shapes[name]}, got {arr.dtype} {arr.shape}"
-                )
-        if (self.depth < 0).any() or not np.isfinite(self.depth).all():
+    def check(self) -> None:
+        if len(self.view_names) != len(self.yaw_deg):
             raise ContractError(
-                f"[E301] render.Output.depth of scan {self.scan_id!r}: negative or non-finite"
+                f"render.Output.view_names of scan {self.scan_id!r}: {len(self.view_names)} names "
+                f"for {len(self.yaw_deg)} views"
             )
+        if (self.depth < 0).any() or not np.isfinite(self.depth).all():
+            raise ContractError(f"render.Output.depth of scan {self.scan_id!r}: negative or non-finite")
         if self.face_id is None:
             return
         if (self.face_id < -1).any() or (self.face_id >= max(self.n_faces, 1)).any():
             raise ContractError(
-                f"[E301] render.Output.face_id of scan {self.scan_id!r}: ids outside [-1, {self.n_faces})"
+                f"render.Output.face_id of scan {self.scan_id!r}: ids outside [-1, {self.n_faces})"
             )
         if ((self.face_id >= 0) & ~self.mask).any():
-            raise ContractError(f"[E301] render.Output of scan {self.scan_id!r}: face ids outside the mask")
+            raise ContractError(f"render.Output of scan {self.scan_id!r}: face ids outside the mask")
 
-    def save(self, dir: Path) -> None:
-        """Write ``rgb_lit.webp``, ``rgb_unlit.webp``, ``artifact.npz``, ``output.json`` and
-        ``qa_render.png`` into ``dir`` (storage: module docstring)."""
-        dir = Path(dir)
-        files = {k: write_image_stack(dir, k, getattr(self, k)) for k in ("rgb_lit", "rgb_unlit")}
-        base, step, steps = encode_depth(self.depth)
-        arrays = {
-            "depth_base": base,
-            "depth_step": np.array(step),
-            "depth_steps": steps,
-            "mask_bits": pack_bool(self.mask),
-            "shape": np.array(self.mask.shape, dtype=np.int64),
-            **{n: getattr(self, n) for n in ("K", "c2w", "yaw_deg", "pitch_deg")},
-        }
-        keep = [n for n in OPTIONAL if n in self.keep and getattr(self, n) is not None]
-        arrays.update({n: getattr(self, n) for n in keep})
+    def npz_options(self) -> dict:
         # depth steps and mask bits are smooth: zlib level 6 takes a sixth off them
-        smooth = {"depth_steps": 6, "mask_bits": 6}
-        save_npz(dir / "artifact.npz", arrays, compress=True, level=6 if self.compress else 1, levels=smooth)
-        meta = {
-            k: getattr(self, k)
-            for k in (
-                "scan_id",
-                "unit",
-                "up",
-                "forward",
-                "axes_source",
-                "backend",
-                "color_source",
-                "n_vertices",
-                "n_faces",
-                "compress",
-            )
-        }
+        levels = {"depth_steps": 6, "mask_bits": 6}
+        return {"compress": True, "level": 6 if self.compress else 1, "levels": levels}
+
+    def encode(self, arrays: dict, meta: dict) -> None:
+        """Storage of the module docstring: depth on its grid, mask as bits, the optional
+        arrays only when kept; output.json also says how each is stored and its frame."""
+        base, step, steps = encode_depth(arrays.pop("depth"))
+        arrays.update(
+            depth_base=base,
+            depth_step=np.array(step),
+            depth_steps=steps,
+            mask_bits=pack_bool(arrays.pop("mask")),
+            shape=np.array(self.mask.shape, dtype=np.int64),
+        )
+        keep = [n for n in OPTIONAL if n in self.keep and n in arrays]
+        for n in OPTIONAL:
+            if n not in keep:
+                arrays.pop(n, None)
         meta.update(
-            view_names=list(self.view_names),
-            probe_scores=self.probe_scores,
-            warnings=list(self.warnings),
-            version=self.VERSION,
             keep=keep,
             storage={
-                **{n: f"{files[n]}: lossless WebP, views one under the other" for n in files},
+                **{
+                    n: f"{image_stack_file(n, getattr(self, n).shape)}: {IMAGE_STACK_NOTE}"
+                    for n in self.SIDECARS
+                },
                 "depth": "depth_base (per view) + (q - 1) x depth_step, q = cumsum of depth_steps "
                 "along rows (uint16); q = 0: background",
                 "mask": "bits",
@@ -276,46 +211,24 @@ class Output:
                 "K": "pixels, pixel centres at integer coordinates",
             },
         )
-        write_json(dir / "output.json", meta)
+
+    @classmethod
+    def decode(cls, arrays: dict, meta: dict, version: int) -> None:
+        if version != cls.VERSION:
+            meta.setdefault("keep", list(OPTIONAL))  # every array was stored
+            return
+        shape = tuple(int(x) for x in arrays.pop("shape"))
+        step = float(arrays.pop("depth_step"))
+        arrays["depth"] = decode_depth(arrays.pop("depth_base"), step, arrays.pop("depth_steps"))
+        arrays["mask"] = unpack_bool(arrays.pop("mask_bits"), shape)
+
+    def write_extras(self, dir: Path) -> None:
         labels = [f"{n} lit" for n in self.view_names] + [f"{n} unlit" for n in self.view_names]
         write_png(
             dir / "qa_render.png",
             contact_sheet(
                 list(self.rgb_lit) + list(self.rgb_unlit), labels, cols=len(self.view_names), tile=QA_TILE
             ),
-        )
-
-    @classmethod
-    def load(cls, dir: Path) -> Output:
-        dir = Path(dir)
-        arrays = dict(load_npz(dir / "artifact.npz"))
-        meta = read_json(dir / "output.json")
-        n = len(meta["view_names"])
-        if "rgb_lit" not in arrays:  # VERSION 3: compact storage (module docstring)
-            shape = tuple(int(x) for x in arrays.pop("shape"))
-            step = float(arrays.pop("depth_step"))
-            arrays["depth"] = decode_depth(arrays.pop("depth_base"), step, arrays.pop("depth_steps"))
-            arrays["mask"] = unpack_bool(arrays.pop("mask_bits"), shape)
-            for name in ("rgb_lit", "rgb_unlit"):
-                arrays[name] = read_image_stack(dir, name, n)
-        for name in OPTIONAL:
-            arrays.setdefault(name, None)
-        return cls(
-            scan_id=meta["scan_id"],
-            unit=meta["unit"],
-            view_names=tuple(meta["view_names"]),
-            up=meta["up"],
-            forward=meta["forward"],
-            axes_source=meta["axes_source"],
-            probe_scores=meta["probe_scores"],
-            backend=meta["backend"],
-            color_source=meta["color_source"],
-            n_vertices=meta["n_vertices"],
-            n_faces=meta["n_faces"],
-            warnings=tuple(meta["warnings"]),
-            compress=meta["compress"],
-            keep=tuple(meta.get("keep", OPTIONAL)),
-            **{k: arrays[k] for k in cls._ARRAYS},
         )
 
 
@@ -543,14 +456,3 @@ def run(
         compress=cfg.compress,
         keep=tuple(cfg.keep),
     )
-
-
-SPEC = StageSpec(
-    name="render",
-    config_key="render",
-    version=STAGE_VERSION,
-    upstream=("clean",),  # its key holds clean's; the runner passes clean's working copy
-    needs_flame=False,
-    output_cls=Output,
-    run=run,
-)

@@ -49,36 +49,26 @@ near-surface region is empty; E664 ``flame_face`` needs the model's ``face`` mas
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar, Literal
 
 import numpy as np
+from jaxtyping import Bool, Float, Float32, Float64, Int64, UInt8
 from pydantic import Field
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from headprep.artifacts import (
-    box_grid,
-    from_grid,
-    load_npz,
-    pack_bool,
-    read_image_stack,
-    read_json,
-    save_npz,
-    to_grid,
-    unpack_bool,
-    write_image_stack,
-    write_json,
-)
+from headprep.artifacts import box_grid, from_grid, pack_bool, to_grid, unpack_bool
+from headprep.config_base import StageConfig
 from headprep.errors import ContractError, StageError
 from headprep.geometry.frames import apply, flame_to_train
 from headprep.geometry.mesh_sampling import bary_points, face_areas_normals, sample_area, vertex_normals
 from headprep.geometry.winding import inside_labels, winding_numbers
 from headprep.imaging.ortho import render_yaw_views, yaw_rotation
 from headprep.scan.load import Scan
-from headprep.stages.base import StageConfig, StageSpec
 from headprep.stages.fit_check import fitted_vertices
+from headprep.stages.output_io import ImageStack, StageOutput
 from headprep.stages.sample_qa import qa_sample_image
 
 LOG = logging.getLogger("headprep")
@@ -135,29 +125,35 @@ class Config(StageConfig):
 
 
 @dataclass(frozen=True)
-class Output:
+class Output(StageOutput):
     """Training samples of one scan. Arrays in the training frame unless stated."""
 
+    STAGE: ClassVar[str] = "sample"
     VERSION: ClassVar[int] = 2
+    VERSION_KEY: ClassVar[str] = "VERSION"
+    READS: ClassVar[tuple[int, ...]] = (1,)  # 1: arrays as computed, views inside artifact.npz
+    SIDECARS: ClassVar[dict] = {"view_rgb": ImageStack("view_mask"), "view_normal": ImageStack("view_mask")}
+    # the occupancy grid steps are noise to deflate: stored (no time, 0.1 % more bytes)
+    NPZ: ClassVar[dict] = {"compress": True, "levels": {"occ_q": 0}}
 
-    occ_points: np.ndarray  # (N, 3) float32 occupancy points, training frame; face, rest, uniform
+    occ_points: Float32[np.ndarray, "n 3"]  # occupancy points, training frame; face, rest, uniform
     #   (on a 16-bit grid over their box: module docstring, "Storage")
-    occ_labels: np.ndarray  # (N,) uint8 1 = inside the scan (winding number > inside_threshold)
-    occ_winding: np.ndarray | None  # (N,) float32 orientation-corrected generalised winding number
+    occ_labels: UInt8[np.ndarray, " n"]  # 1 = inside the scan (winding number > inside_threshold)
+    occ_winding: Float32[np.ndarray, " n"] | None  # orientation-corrected generalised winding number
     #   (None when loaded and not in Config.keep)
-    surf_points: np.ndarray  # (M, 3) float32 points on the scan surface, training frame
-    surf_normals: np.ndarray  # (M, 3) float32 unit outward face normals of the sampled triangles
-    surf_colors: np.ndarray  # (M, 3) float32 unlit colour in [0, 1] (texture at the point's UV)
-    surf_face_ids: np.ndarray  # (M,) int64 scan face of each surface point
-    view_rgb: np.ndarray  # (K, S, S, 3) uint8 unlit colour, white background
-    view_normal: np.ndarray  # (K, S, S, 3) uint8 0.5 n + 0.5 (normals in the turned mesh's frame)
-    view_mask: np.ndarray  # (K, S, S) bool pixel sees the scan
-    view_yaw: np.ndarray  # (K,) float64 yaw of each view, radians about +y through J0
-    view_global_orient: np.ndarray  # (K, 3) float64 axis-angle log(R_y(yaw_k) R_fit), FLAME global pose
-    T_scan_to_train: np.ndarray  # (4, 4) float64 scan frame (scan units) -> training frame
-    T_flame_to_train: np.ndarray  # (4, 4) float64 FLAME frame (metres) -> training frame
-    root_joint: np.ndarray  # (3,) float64 fitted FLAME root joint J0 (posed), training frame
-    qa_slice: np.ndarray  # (Q, Q) float32 winding numbers on the plane x = J0_x, rows y 1..-1, cols z -1..1
+    surf_points: Float32[np.ndarray, "m 3"]  # points on the scan surface, training frame
+    surf_normals: Float32[np.ndarray, "m 3"]  # unit outward face normals of the sampled triangles
+    surf_colors: Float32[np.ndarray, "m 3"]  # unlit colour in [0, 1] (texture at the point's UV)
+    surf_face_ids: Int64[np.ndarray, " m"]  # scan face of each surface point
+    view_rgb: UInt8[np.ndarray, "k s s 3"]  # unlit colour, white background
+    view_normal: UInt8[np.ndarray, "k s s 3"]  # 0.5 n + 0.5 (normals in the turned mesh's frame)
+    view_mask: Bool[np.ndarray, "k s s"]  # pixel sees the scan
+    view_yaw: Float[np.ndarray, " k"]  # yaw of each view, radians about +y through J0
+    view_global_orient: Float[np.ndarray, "k 3"]  # axis-angle log(R_y(yaw_k) R_fit), FLAME global pose
+    T_scan_to_train: Float[np.ndarray, "4 4"]  # scan frame (scan units) -> training frame
+    T_flame_to_train: Float[np.ndarray, "4 4"]  # FLAME frame (metres) -> training frame
+    root_joint: Float[np.ndarray, " 3"]  # fitted FLAME root joint J0 (posed), training frame
+    qa_slice: Float[np.ndarray, "q q"]  # winding numbers on the plane x = J0_x, rows y 1..-1, cols z -1..1
     n_near_face: int  # points drawn from the face region (first rows of occ_points)
     n_near_rest: int  # points drawn from the rest (next rows); then the uniform points
     face_region: str  # rule used ("z_half" | "flame_face")
@@ -166,82 +162,35 @@ class Output:
     orientation_sign: float  # +1 if the scan's triangles face outwards, -1 if inwards (corrected)
     inside_threshold: float  # winding-number threshold of occ_labels
     view_extent: float  # half-width of the orthographic view window, training units
-    occ_grid: np.ndarray | None = None  # (2, 3) float64 [lo; step] of occ_points' 16-bit grid,
+    occ_grid: Float64[np.ndarray, "2 3"] | None = None  # [lo; step] of occ_points' 16-bit grid,
     #   training units (None: built by hand; save() then puts the points on their box's grid)
     keep: tuple[str, ...] = ()  # optional arrays save() stores ("occ_winding")
     frame: str = FRAME
     inside_test: str = "igl.fast_winding_number"
     normal_kind: str = "surface: face normal of the sampled triangle; views: interpolated vertex normal"
 
-    def __post_init__(self) -> None:
-        n, m = len(self.occ_points), len(self.surf_points)
-        k = len(self.view_yaw)
-        checks = [
-            (
-                self.occ_points.shape == (n, 3) and self.occ_points.dtype == np.float32,
-                "occ_points (N, 3) float32",
-            ),
-            (self.occ_labels.shape == (n,) and self.occ_labels.dtype == np.uint8, "occ_labels (N,) uint8"),
-            (
-                self.occ_winding is None
-                or (self.occ_winding.shape == (n,) and self.occ_winding.dtype == np.float32),
-                "occ_winding (N,) float32",
-            ),
-            (self.surf_points.shape == (m, 3) and self.surf_points.dtype == np.float32, "surf_points (M, 3)"),
-            (
-                self.surf_normals.shape == (m, 3) and self.surf_normals.dtype == np.float32,
-                "surf_normals (M, 3)",
-            ),
-            (self.surf_colors.shape == (m, 3) and self.surf_colors.dtype == np.float32, "surf_colors (M, 3)"),
-            (self.surf_face_ids.shape == (m,), "surf_face_ids (M,)"),
-            (
-                self.view_rgb.ndim == 4
-                and self.view_rgb.shape[0] == k
-                and self.view_rgb.shape[3] == 3
-                and self.view_rgb.dtype == np.uint8,
-                "view_rgb (K, S, S, 3) uint8",
-            ),
-            (
-                self.view_normal.shape == self.view_rgb.shape and self.view_normal.dtype == np.uint8,
-                "view_normal",
-            ),
-            (self.view_mask.shape == self.view_rgb.shape[:3] and self.view_mask.dtype == bool, "view_mask"),
-            (self.view_global_orient.shape == (k, 3), "view_global_orient (K, 3)"),
-            (
-                self.T_scan_to_train.shape == (4, 4) and self.T_flame_to_train.shape == (4, 4),
-                "4x4 transforms",
-            ),
-            (self.root_joint.shape == (3,), "root_joint (3,)"),
-            (self.n_near_face + self.n_near_rest <= n, "n_near_face + n_near_rest <= N"),
-        ]
-        for ok, what in checks:
-            if not ok:
-                raise ContractError(f"[E301] sample Output: expected {what}", "re-run 'headprep sample'")
+    def check(self) -> None:
+        m = len(self.surf_points)
+        if self.n_near_face + self.n_near_rest > len(self.occ_points):
+            raise ContractError(
+                "sample Output: expected n_near_face + n_near_rest <= N", "re-run 'headprep sample'"
+            )
         if not (np.isfinite(self.occ_points).all() and np.isfinite(self.surf_points).all()):
-            raise ContractError("[E301] sample Output: non-finite sample points", "re-run 'headprep sample'")
+            raise ContractError("sample Output: non-finite sample points", "re-run 'headprep sample'")
         if not np.isin(self.occ_labels, (0, 1)).all():
-            raise ContractError("[E301] sample Output.occ_labels: expected 0/1", "")
+            raise ContractError("sample Output.occ_labels: expected 0/1", "")
         if m and np.abs(np.linalg.norm(self.surf_normals, axis=1) - 1.0).max() > 1e-4:
-            raise ContractError("[E301] sample Output.surf_normals: expected unit vectors", "")
+            raise ContractError("sample Output.surf_normals: expected unit vectors", "")
         if m and (self.surf_colors.min() < 0.0 or self.surf_colors.max() > 1.0):
-            raise ContractError("[E301] sample Output.surf_colors: expected values in [0, 1]", "")
+            raise ContractError("sample Output.surf_colors: expected values in [0, 1]", "")
 
-    def save(self, dir: Path) -> None:
-        """Write ``artifact.npz`` (arrays, compact: module docstring), ``view_rgb.webp``,
-        ``view_normal.webp``, ``output.json`` (scalars) and ``qa_sample.png``."""
-        from headprep.imaging.qa import write_png
-
-        dir = Path(dir)
-        arrays, scalars = {}, {"VERSION": self.VERSION}
-        for f in fields(self):
-            value = getattr(self, f.name)
-            if f.name == "keep":
-                scalars[f.name] = list(value)
-            elif f.name != "occ_grid" and (f.name != "occ_winding" or "occ_winding" in self.keep):
-                (arrays if isinstance(value, np.ndarray) else scalars)[f.name] = value
-        for name in ("view_rgb", "view_normal"):
-            write_image_stack(dir, name, arrays.pop(name))
-        grid = box_grid(self.occ_points) if self.occ_grid is None else self.occ_grid
+    def encode(self, arrays: dict, meta: dict) -> None:
+        """The compact storage of the module docstring; occ_winding only when kept."""
+        if "occ_winding" not in self.keep:
+            arrays.pop("occ_winding", None)
+        grid = arrays.get("occ_grid")
+        if grid is None:
+            grid = box_grid(self.occ_points)
         arrays.update(
             occ_grid=grid,
             occ_q=to_grid(arrays.pop("occ_points"), grid),
@@ -249,41 +198,28 @@ class Output:
             view_mask_bits=pack_bool(arrays.pop("view_mask")),
             view_mask_shape=np.array(self.view_mask.shape, dtype=np.int64),
             surf_face_ids=self.surf_face_ids.astype(np.int32),
-            **{k: arrays[k].astype(np.float16) for k in _FLOAT16 if arrays.get(k) is not None},
+            **{k: arrays[k].astype(np.float16) for k in _FLOAT16 if k in arrays},
         )
-        # the occupancy grid steps are noise to deflate: stored (no time, 0.1 % more bytes)
-        save_npz(dir / "artifact.npz", arrays, compress=True, levels={"occ_q": 0})
-        write_json(dir / "output.json", scalars)
-        write_png(dir / "qa_sample.png", qa_sample_image(self))
 
     @classmethod
-    def load(cls, dir: Path) -> Output:
-        dir = Path(dir)
-        arrays = dict(load_npz(dir / "artifact.npz"))
-        scalars = read_json(dir / "output.json")
-        version = scalars.pop("VERSION", None)
-        if version not in (1, cls.VERSION):
-            raise ContractError(
-                f"[E301] sample Output in {dir}: version {version}, expected {cls.VERSION}",
-                "re-run 'headprep sample --force'",
-            )
-        if version == cls.VERSION:
-            n = int(arrays["view_mask_shape"][0])
-            for name in ("view_rgb", "view_normal"):
-                arrays[name] = read_image_stack(dir, name, n)
-            arrays["occ_points"] = from_grid(arrays.pop("occ_q"), arrays["occ_grid"])
-            n_occ = len(arrays["occ_points"])
-            arrays["occ_labels"] = unpack_bool(arrays.pop("occ_label_bits"), (n_occ,)).astype(np.uint8)
-            arrays["view_mask"] = unpack_bool(arrays.pop("view_mask_bits"), arrays.pop("view_mask_shape"))
-            arrays["surf_face_ids"] = arrays["surf_face_ids"].astype(np.int64)
-            for k in _FLOAT16:
-                if k in arrays:
-                    arrays[k] = arrays[k].astype(np.float32)
-            arrays.setdefault("occ_winding", None)
-            scalars["keep"] = tuple(scalars.get("keep", ()))
-            nrm = arrays["surf_normals"]
-            arrays["surf_normals"] = nrm / np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
-        return cls(**arrays, **scalars)  # a version-1 entry loads with occ_grid None
+    def decode(cls, arrays: dict, meta: dict, version: int) -> None:
+        if version != cls.VERSION:
+            return  # a version-1 entry holds the arrays as computed (and loads with occ_grid None)
+        arrays["occ_points"] = from_grid(arrays.pop("occ_q"), arrays["occ_grid"])
+        n_occ = len(arrays["occ_points"])
+        arrays["occ_labels"] = unpack_bool(arrays.pop("occ_label_bits"), (n_occ,)).astype(np.uint8)
+        arrays["view_mask"] = unpack_bool(arrays.pop("view_mask_bits"), arrays.pop("view_mask_shape"))
+        arrays["surf_face_ids"] = arrays["surf_face_ids"].astype(np.int64)
+        for k in _FLOAT16:
+            if k in arrays:
+                arrays[k] = arrays[k].astype(np.float32)
+        nrm = arrays["surf_normals"]
+        arrays["surf_normals"] = nrm / np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
+
+    def write_extras(self, dir: Path) -> None:
+        from headprep.imaging.qa import write_png
+
+        write_png(dir / "qa_sample.png", qa_sample_image(self))
 
 
 _FLOAT16 = ("surf_colors", "surf_normals", "occ_winding", "qa_slice")  # stored as float16
@@ -444,15 +380,3 @@ def run(
         inside_threshold=float(cfg.inside_threshold),
         view_extent=float(cfg.view_extent),
     )
-
-
-SPEC = StageSpec(
-    name="sample",
-    config_key="sample",
-    version=STAGE_VERSION,
-    upstream=("fit-flame",),
-    needs_flame=True,
-    output_cls=Output,
-    run=run,
-    scan="full",
-)

@@ -22,26 +22,20 @@ from __future__ import annotations
 
 import hashlib
 import logging
-from dataclasses import dataclass, fields
-from pathlib import Path
+from dataclasses import dataclass
 from typing import ClassVar, Literal
 
 import numpy as np
+from jaxtyping import Float32, Int32
 
-from headprep.artifacts import (
-    dequantize_unit_bary,
-    load_npz,
-    quantize_unit_bary,
-    read_json,
-    save_npz,
-    write_json,
-)
+from headprep.artifacts import dequantize_unit_bary, quantize_unit_bary
+from headprep.config_base import StageConfig
 from headprep.errors import ContractError, StageError
 from headprep.geometry.closest import ClosestPointQuery
 from headprep.geometry.frames import TRAIN_SCALE, apply
 from headprep.scan.load import Scan
-from headprep.stages.base import StageConfig, StageSpec
 from headprep.stages.fit_check import fitted_vertices
+from headprep.stages.output_io import StageOutput
 
 LOG = logging.getLogger("headprep")
 STAGE_VERSION = 2  # 2: compact storage
@@ -69,53 +63,42 @@ class PointTargets:
 
 
 @dataclass(frozen=True)
-class Output:
+class Output(StageOutput):
     """Skinning targets of one scan (rows follow the sample stage's point order)."""
 
+    STAGE: ClassVar[str] = "skin-targets"
     VERSION: ClassVar[int] = 2
+    VERSION_KEY: ClassVar[str] = "VERSION"
+    READS: ClassVar[tuple[int, ...]] = (1,)  # 1: arrays as computed
+    NPZ: ClassVar[dict] = {"compress": True}
 
-    occ_face_ids: np.ndarray  # (N,) int32 FLAME face nearest to sample.occ_points[i]
-    occ_bary: np.ndarray  # (N, 3) float32 barycentrics of the nearest point (sum 1, >= 0)
-    occ_dist: np.ndarray  # (N,) float32 distance, training units (posed FLAME, training frame)
-    surf_face_ids: np.ndarray  # (M,) int32 FLAME face nearest to sample.surf_points[i]
-    surf_bary: np.ndarray  # (M, 3) float32
-    surf_dist: np.ndarray  # (M,) float32 training units
+    occ_face_ids: Int32[np.ndarray, " n"]  # FLAME face nearest to sample.occ_points[i]
+    occ_bary: Float32[np.ndarray, "n 3"]  # barycentrics of the nearest point (sum 1, >= 0)
+    occ_dist: Float32[np.ndarray, " n"]  # distance, training units (posed FLAME, training frame)
+    surf_face_ids: Int32[np.ndarray, " m"]  # FLAME face nearest to sample.surf_points[i]
+    surf_bary: Float32[np.ndarray, "m 3"]
+    surf_dist: Float32[np.ndarray, " m"]  # training units
     flame_name: str  # FLAME model the targets refer to
     flame_faces_sha256: str  # its topology fingerprint (faces_sha256)
     n_flame_faces: int
     frame: str = "training (FLAME6); nearest points on the posed fitted FLAME mesh"
 
-    def __post_init__(self) -> None:
+    def check(self) -> None:
         for prefix in ("occ", "surf"):
             fid, bary, dist = (getattr(self, f"{prefix}_{s}") for s in ("face_ids", "bary", "dist"))
             n = len(fid)
-            ok = (
-                fid.shape == (n,)
-                and fid.dtype == np.int32
-                and bary.shape == (n, 3)
-                and bary.dtype == np.float32
-                and dist.shape == (n,)
-                and dist.dtype == np.float32
-            )
-            if not ok:
-                raise ContractError(
-                    f"[E301] skin-targets Output.{prefix}_*: expected face_ids (N,) int32, "
-                    "bary (N, 3) float32, dist (N,) float32",
-                    "re-run 'headprep skin-targets'",
-                )
             if n and (fid.min() < 0 or fid.max() >= self.n_flame_faces):
                 raise ContractError(
-                    f"[E301] skin-targets Output.{prefix}_face_ids: outside the "
-                    f"{self.n_flame_faces} FLAME faces",
+                    f"skin-targets Output.{prefix}_face_ids: outside the {self.n_flame_faces} FLAME faces",
                     "re-run 'headprep skin-targets'",
                 )
             if n and (bary.min() < 0 or np.abs(bary.sum(axis=1) - 1.0).max() > BARY_SUM_TOL):
                 raise ContractError(
-                    f"[E301] skin-targets Output.{prefix}_bary: expected non-negative rows summing to 1",
+                    f"skin-targets Output.{prefix}_bary: expected non-negative rows summing to 1",
                     "re-run 'headprep skin-targets'",
                 )
             if n and not (np.isfinite(dist).all() and dist.min() >= 0):
-                raise ContractError(f"[E301] skin-targets Output.{prefix}_dist: expected finite, >= 0", "")
+                raise ContractError(f"skin-targets Output.{prefix}_dist: expected finite, >= 0", "")
 
     @property
     def occupancy(self) -> PointTargets:
@@ -125,40 +108,22 @@ class Output:
     def surface(self) -> PointTargets:
         return PointTargets(self.surf_face_ids, self.surf_bary, self.surf_dist)
 
-    def save(self, dir: Path) -> None:
-        """Write ``artifact.npz`` (arrays, compact: module docstring) and ``output.json``."""
-        dir = Path(dir)
-        arrays, scalars = {}, {"VERSION": self.VERSION}
-        for f in fields(self):
-            value = getattr(self, f.name)
-            if not isinstance(value, np.ndarray):
-                scalars[f.name] = value
+    def encode(self, arrays: dict, meta: dict) -> None:
+        """Face ids uint16 (int32 past 65,536 faces), barycentrics on the 1/65535 grid,
+        distances float16 (module docstring)."""
         ids = np.uint16 if self.n_flame_faces <= 65536 else np.int32
         for prefix in ("occ", "surf"):
-            t = self.occupancy if prefix == "occ" else self.surface
-            arrays[f"{prefix}_face_ids"] = t.face_ids.astype(ids)
-            arrays[f"{prefix}_bary_q"] = quantize_unit_bary(t.bary)
-            arrays[f"{prefix}_dist"] = t.dist.astype(np.float16)
-        save_npz(dir / "artifact.npz", arrays, compress=True)
-        write_json(dir / "output.json", scalars)
+            arrays[f"{prefix}_face_ids"] = arrays[f"{prefix}_face_ids"].astype(ids)
+            arrays[f"{prefix}_bary_q"] = quantize_unit_bary(arrays.pop(f"{prefix}_bary"))
+            arrays[f"{prefix}_dist"] = arrays[f"{prefix}_dist"].astype(np.float16)
 
     @classmethod
-    def load(cls, dir: Path) -> Output:
-        dir = Path(dir)
-        scalars = read_json(dir / "output.json")
-        version = scalars.pop("VERSION", None)
-        if version not in (1, cls.VERSION):
-            raise ContractError(
-                f"[E301] skin-targets Output in {dir}: version {version}, expected {cls.VERSION}",
-                "re-run 'headprep skin-targets --force'",
-            )
-        arrays = dict(load_npz(dir / "artifact.npz"))
+    def decode(cls, arrays: dict, meta: dict, version: int) -> None:
         if version == cls.VERSION:
             for prefix in ("occ", "surf"):
                 arrays[f"{prefix}_face_ids"] = arrays[f"{prefix}_face_ids"].astype(np.int32)
                 arrays[f"{prefix}_bary"] = dequantize_unit_bary(arrays.pop(f"{prefix}_bary_q"))
                 arrays[f"{prefix}_dist"] = arrays[f"{prefix}_dist"].astype(np.float32)
-        return cls(**arrays, **scalars)
 
 
 def gather(
@@ -273,15 +238,3 @@ def run(
         flame_faces_sha256=faces_sha256(flame.faces),
         n_flame_faces=len(flame.faces),
     )
-
-
-SPEC = StageSpec(
-    name="skin-targets",
-    config_key="skin_targets",
-    version=STAGE_VERSION,
-    upstream=("sample", "fit-flame"),
-    needs_flame=True,
-    output_cls=Output,
-    run=run,
-    scan="full",
-)

@@ -16,9 +16,14 @@ from pathlib import Path
 
 import numpy as np
 
-from headprep.errors import CacheError, ContractError
+from headprep.cache import Cache
+from headprep.errors import ContractError
 from headprep.flame.model import FlameModel
 from headprep.geometry.frames import flame_to_train
+from headprep.pipeline.config import load_config
+from headprep.pipeline.outputs import config_keys, load_outputs, outputs_key, require_outputs
+from headprep.pipeline.runner import select_rows
+from headprep.scan.manifest import read_manifest
 from headprep.train.dataset import ScanTrainData, Stage1Dataset
 from headprep.train.run_config import Stage1RunConfig
 
@@ -90,19 +95,11 @@ def _views(sample) -> dict:
 
 
 def _load_scan(
-    scan_id: str, dirs: dict[str, Path], flame: FlameModel, source_key: str, with_views: bool = False
+    scan_id: str, entries: dict, flame: FlameModel, source_key: str, with_views: bool = False
 ) -> ScanTrainData:
-    from headprep.stages import fit_flame, sample, skin_targets
-
-    skin = skin_targets.Output.load(dirs["skin-targets"]) if "skin-targets" in dirs else None
+    outs = load_outputs(entries)
     return scan_from_outputs(
-        scan_id,
-        sample.Output.load(dirs["sample"]),
-        fit_flame.Output.load(dirs["fit-flame"]),
-        skin,
-        flame,
-        source_key,
-        with_views,
+        scan_id, outs["sample"], outs["fit-flame"], outs.get("skin-targets"), flame, source_key, with_views
     )
 
 
@@ -110,11 +107,6 @@ def cache_dataset(
     cfg: Stage1RunConfig, flame: FlameModel, with_nn: bool, with_views: bool = False
 ) -> Stage1Dataset:
     """A lazy :class:`Stage1Dataset` over the cached stage outputs of the manifest's scans."""
-    from headprep.cache import Cache
-    from headprep.pipeline.config import load_config
-    from headprep.pipeline.runner import select_rows, stage_keys
-    from headprep.scan.manifest import read_manifest
-
     d = cfg.data
     manifest = read_manifest(d.manifest, d.root or None)
     rows = select_rows(manifest, splits=tuple(d.splits))
@@ -125,23 +117,10 @@ def cache_dataset(
         log.warning("training on each scan's most recent cached outputs (set data.pipeline for exact keys)")
     sources, ids, keys = [], [], []
     for row in rows:
-        if pipeline is not None:
-            want = {}
-            for s in stages:  # "sample" is not upstream of "fit-flame": ask for each
-                want.update(stage_keys(s, row, pipeline, manifest.root))
-            entries = {s: cache.require(s, row.scan_id, want[s]) for s in stages}
-        else:
-            entries = {s: cache.latest(s, row.scan_id) for s in stages}
-            missing = [s for s, e in entries.items() if e is None]
-            if missing:
-                raise CacheError(
-                    "E201",
-                    f"no {missing[0]!r} output for scan {row.scan_id!r} in {d.cache_dir}",
-                    f"run 'headprep run --until {stages[-1]}'",
-                )
-        key = ";".join(f"{s}:{e.key}" for s, e in entries.items())
-        dirs = {s: e.path for s, e in entries.items()}
-        sources.append(partial(_load_scan, row.scan_id, dirs, flame, key, with_views))
+        want = config_keys(row, stages, pipeline, manifest.root) if pipeline is not None else None
+        entries = require_outputs(cache, row.scan_id, stages, want)
+        key = outputs_key(entries)
+        sources.append(partial(_load_scan, row.scan_id, entries, flame, key, with_views))
         ids.append(row.scan_id)
         keys.append(key)
     tc = cfg.train
@@ -165,19 +144,10 @@ def build_dataset(cfg: Stage1RunConfig, flame: FlameModel) -> Stage1Dataset:
         from headprep.train.synthetic import synthetic_scans
 
         d = cfg.data
-        scans = synthetic_scans(
-            flame,
-            d.n_scans,
-            seed=d.seed,
-            n_near=d.n_near,
-            n_uniform=d.n_uniform,
-            hair=d.hair,
-            pose_scale=d.pose_scale,
-            with_nn=with_nn,
-            n_surface=d.n_surface,
-            n_views=d.n_views if stage2 else 0,
-            view_size=d.view_size,
+        same = d.model_dump(
+            include={"seed", "n_near", "n_uniform", "hair", "pose_scale", "n_surface", "view_size"}
         )
+        scans = synthetic_scans(flame, d.n_scans, with_nn=with_nn, n_views=d.n_views if stage2 else 0, **same)
         return Stage1Dataset.from_scans(scans, cfg.train.points_near, cfg.train.points_uniform, with_nn)
     return cache_dataset(cfg, flame, with_nn, with_views=stage2)
 

@@ -21,7 +21,7 @@ from torch.utils.data import Dataset, Sampler
 
 from headprep.errors import ContractError
 from headprep.flame.model import FlameParams
-from headprep.model.ganhead import Stage1Batch
+from headprep.model.batch import Stage1Batch
 
 FLAME_SIZES = {
     "betas": 100,
@@ -145,6 +145,28 @@ class ScanTrainData:
 ScanSource = ScanTrainData | Callable[[], ScanTrainData]
 
 
+class LazyCache:
+    """The ``size`` most recently used values of zero-argument loaders, by key (per process)."""
+
+    def __init__(self, size: int) -> None:
+        self.size = size
+        self._values: OrderedDict = OrderedDict()
+
+    def get(self, key, load: Callable):
+        """The value of ``key``: kept, or ``load()`` (then the least recently used beyond ``size`` go)."""
+        if key in self._values:
+            self._values.move_to_end(key)
+        else:
+            self._values[key] = load()
+            while len(self._values) > self.size:
+                self._values.popitem(last=False)
+        return self._values[key]
+
+    def keys(self) -> list:
+        """The kept keys, least recently used first."""
+        return list(self._values)
+
+
 class Stage1Dataset(Dataset):
     """Map-style dataset over scans; an item key is ``(scan index, item seed)``.
 
@@ -176,8 +198,7 @@ class Stage1Dataset(Dataset):
         self.scan_ids = list(scan_ids)
         self.source_keys = list(source_keys) if source_keys is not None else None
         self.points_near, self.points_uniform, self.with_nn = points_near, points_uniform, with_nn
-        self.max_cached = max_cached
-        self._loaded: OrderedDict[int, ScanTrainData] = OrderedDict()
+        self.loaded = LazyCache(max_cached)
 
     @classmethod
     def from_scans(
@@ -191,15 +212,7 @@ class Stage1Dataset(Dataset):
     def scan(self, i: int) -> ScanTrainData:
         """Scan ``i`` (loaded on first use; least recently used lazy scans are dropped)."""
         src = self.sources[i]
-        if isinstance(src, ScanTrainData):
-            return src
-        if i in self._loaded:
-            self._loaded.move_to_end(i)
-        else:
-            self._loaded[i] = src()
-            while len(self._loaded) > self.max_cached:
-                self._loaded.popitem(last=False)
-        return self._loaded[i]
+        return src if isinstance(src, ScanTrainData) else self.loaded.get(i, src)
 
     def __getitem__(self, key: tuple[int, int]) -> dict:
         i, seed = key
@@ -233,6 +246,11 @@ class Stage1Dataset(Dataset):
                 "nn_dist": torch.from_numpy(np.asarray(s.nn_dist[pick], np.float32)),
             }
         return item
+
+    @staticmethod
+    def collate(items: list[dict]) -> Stage1Batch:
+        """Items -> a batch (the module's :func:`collate`)."""
+        return collate(items)
 
     def key(self) -> str:
         """Dataset key: sha256 over the sorted (scan id, source key) pairs."""

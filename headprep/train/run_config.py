@@ -13,9 +13,11 @@ from typing import Literal
 
 from pydantic import Field
 
-from headprep.model.config import ModelConfig, TrainConfig
-from headprep.pipeline.config import FlameConfig, load_toml_config
-from headprep.stages.base import StageConfig
+from headprep.config_base import StageConfig
+from headprep.flame.config import FlameConfig
+from headprep.model.config import ModelConfig
+from headprep.pipeline.config import load_toml_config
+from headprep.train.stage1_config import TrainConfig
 from headprep.train.stage2_config import Stage2Config
 
 

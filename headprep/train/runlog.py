@@ -1,4 +1,4 @@
-"""Run folders, the metrics CSV and the progress bar of a training run.
+"""Run folders and the metrics CSV of a training run (the loop, :mod:`headprep.train.loop`, writes them).
 
 A run folder ``<runs_dir>/<YYYYmmdd-HHMMSS>/`` holds ``config.toml`` (the resolved run
 config), ``dataset.json`` (the dataset key and the scan ids in latent-code order),
@@ -8,16 +8,6 @@ config), ``dataset.json`` (the dataset key and the scan ids in latent-code order
 import csv
 import time
 from pathlib import Path
-
-from rich.console import Console
-from rich.progress import (
-    BarColumn,
-    MofNCompleteColumn,
-    Progress,
-    TextColumn,
-    TimeElapsedColumn,
-    TimeRemainingColumn,
-)
 
 from headprep.artifacts import write_json
 from headprep.train.run_config import dump_toml
@@ -44,29 +34,16 @@ def write_run_header(run_dir: Path, run_config: dict, dataset_key: str, scan_ids
     write_json(run_dir / "dataset.json", {"dataset_key": dataset_key, "scan_ids": list(scan_ids)})
 
 
-METRIC_FIELDS = (
-    "step",
-    "epoch",
-    "steps_per_s",
-    "loss",
-    "occ",
-    "flame",
-    "disp",
-    "reg",
-    "bone_occ",
-    "bone_w",
-    "iou",
-    "frac_root",
-    "frac_flame",
-    "time",
-)
+def metric_fields(loss_keys: tuple[str, ...]) -> tuple[str, ...]:
+    """The metrics CSV's columns for a model whose loss dict has ``loss_keys``."""
+    return ("step", "epoch", "steps_per_s", *loss_keys, "time")
 
 
 class MetricsLog:
-    """Append-only CSV of step metrics (columns :data:`METRIC_FIELDS`; terms a step does not
-    have, such as the bone losses after the first epochs, are left empty)."""
+    """Append-only CSV of step metrics (columns ``fields``, or the existing file's header;
+    terms a step does not have, such as the bone losses after the first epochs, are left empty)."""
 
-    def __init__(self, path: Path, fields: tuple[str, ...] = METRIC_FIELDS) -> None:
+    def __init__(self, path: Path, fields: tuple[str, ...]) -> None:
         self.path = path
         self.fields: list[str] | None = None
         if path.is_file() and path.stat().st_size:
@@ -94,19 +71,3 @@ class MetricsLog:
             w = csv.DictWriter(fh, fieldnames=self.fields, extrasaction="ignore", restval="")
             w.writeheader()
             w.writerows(rows)
-
-
-def train_progress(console: Console, enabled: bool) -> Progress:
-    """Rich progress bar: step N/total, steps/s and the current loss."""
-    return Progress(
-        TextColumn("[bold]{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TextColumn("{task.fields[rate]} steps/s"),
-        TextColumn("loss {task.fields[loss]}"),
-        TimeElapsedColumn(),
-        TimeRemainingColumn(),
-        console=console,
-        disable=not enabled,
-        transient=False,
-    )

@@ -9,70 +9,46 @@ stage-1 weights, so every stage-2 run from the same checkpoint shares them), and
 z_detail, z_color, N and T train. With a **stage-2** checkpoint the run resumes exactly
 (model, optimiser, RNG, step) in that checkpoint's run folder.
 
-Run folder (as stage 1): ``config.toml``, ``dataset.json``, ``metrics.csv``,
+This module sets up what stage 2 trains (a :class:`GANHeadFull` built with the ``[stage2]``
+loss settings, its parameter groups, the after-step hook that marks the fine fields trained,
+the precomputed correspondences) and hands it to :func:`headprep.train.loop.run_loop`. Run
+folder (as stage 1): ``config.toml``, ``dataset.json``, ``metrics.csv``,
 ``checkpoints/step_*.pt`` + ``last.pt``, plus ``init.json`` (the stage-1 checkpoint, its
 weights' hash and the precompute folder). Each step: ``stage2.batch_size`` scans per
 process, their surface samples and one random view each, the stage-2 losses
-(:mod:`headprep.model.losses_fine`), backward, clipping, Adam on the stage-2 parameters.
-DDP as in stage 1; each rank precomputes its share of the scans, then all read the cache.
+(:meth:`GANHeadFull.get_loss_dict <headprep.model.ganhead_full.GANHeadFull.get_loss_dict>`),
+backward, clipping, Adam on the stage-2 parameters. DDP as in stage 1; each rank precomputes
+its share of the scans, then all read the cache.
 
 Errors: E713 a non-finite loss; E717 stage 2 cannot start (no or wrong checkpoint, scans
 without views, scan list differs from the checkpoint's).
 """
 
 import logging
-import math
 import time
 from functools import partial
 from pathlib import Path
 
 import torch
-from torch.utils.data import DataLoader
 
 from headprep.artifacts import read_json, write_json
 from headprep.errors import StageError
 from headprep.flame.model import FlameModel
 from headprep.model.ganhead_full import GANHeadFull, coarse_state_hash
-from headprep.pipeline.console import CONSOLE
 from headprep.train import ddp
 from headprep.train.checkpoint import load_checkpoint, restore
-from headprep.train.dataset import Stage1Dataset, StepSampler
+from headprep.train.dataset import Stage1Dataset
+from headprep.train.loop import RunRecord, Trainee, TrainResult, choose_run_dir, make_optimizer, run_loop
 from headprep.train.precompute import cached_correspondences
 from headprep.train.run_config import Stage1RunConfig
-from headprep.train.runlog import MetricsLog, make_run_dir, train_progress, write_run_header
-from headprep.train.stage1 import TrainResult, _checkpoint
-from headprep.train.stage2_data import Stage2Dataset, collate2
+from headprep.train.stage2_data import Stage2Dataset
 
 log = logging.getLogger("headprep")
-
-STAGE2_FIELDS = (
-    "step",
-    "epoch",
-    "steps_per_s",
-    "loss",
-    "rgb_2d",
-    "normal_2d",
-    "color_3d",
-    "normal_3d",
-    "reg_detail",
-    "reg_color",
-    "cos_3d",
-    "frac_root",
-    "frac_pixels",
-    "time",
-)
 
 
 def checkpoint_stage(state: dict) -> int:
     """1 or 2: the training stage a loaded checkpoint was written by."""
     return int(state.get("run_config", {}).get("train", {}).get("stage", 1))
-
-
-def total_steps2(cfg: Stage1RunConfig, n_scans: int, world_size: int) -> int:
-    s2 = cfg.stage2
-    if s2.max_steps is not None:
-        return s2.max_steps
-    return math.ceil(s2.max_epochs * n_scans * s2.passes_per_epoch / (s2.batch_size * world_size))
 
 
 def _precompute_dir(cfg: Stage1RunConfig, init_path: Path, run_dir: Path | None) -> Path:
@@ -108,7 +84,7 @@ def train_stage2(
         write_run: False skips the run folder, CSV and checkpoints (benchmarks).
 
     Returns:
-        A :class:`~headprep.train.stage1.TrainResult` (``stage`` 2; ``model`` the
+        A :class:`~headprep.train.loop.TrainResult` (``stage`` 2; ``model`` the
         :class:`GANHeadFull`).
     """
     cfg = cfg.resolved()  # model.texture.global_orient from stage2.objective when unset
@@ -135,8 +111,7 @@ def train_stage2(
             "use the stage-1 run's data settings (its config.toml)",
         )
     torch.manual_seed(tc.seed)
-    model = GANHeadFull(cfg.model, flame, len(dataset), tc).to(info.device)
-    model.stage2_cfg = s2
+    model = GANHeadFull(cfg.model, flame, len(dataset), tc, s2).to(info.device)
     key = dataset.key()
     start = 0
     init_info = {}
@@ -151,7 +126,7 @@ def train_stage2(
         init_info = {"stage1_checkpoint": str(Path(checkpoint).resolve())}
     model.freeze_coarse()
     model.coarse.deformer.cfg = model.coarse.deformer.cfg.model_copy(update={"max_steps": s2.broyden_steps})
-    opt = torch.optim.Adam(model.fine_parameters(), lr=s2.lr, betas=tuple(s2.adam_betas))
+    opt = make_optimizer(s2, model.fine_parameters())
     if stage == 2:
         start = restore(state, model, opt, dataset_key=key)
         init_file = resumed_dir / "init.json"
@@ -159,13 +134,7 @@ def train_stage2(
     model_hash = coarse_state_hash(model.coarse)
     out_dir = None
     if write_run and info.is_main:
-        if run_dir is not None:
-            out_dir = Path(run_dir)
-            out_dir.mkdir(parents=True, exist_ok=True)
-        elif stage == 2 and (resumed_dir / "config.toml").is_file():
-            out_dir = resumed_dir
-        else:
-            out_dir = make_run_dir(cfg.runs_dir)
+        out_dir = choose_run_dir(run_dir, resumed_dir if stage == 2 else None, cfg.runs_dir)
     init_path = Path(init_info.get("stage1_checkpoint", checkpoint))
     pre_dir = Path(init_info["precompute_dir"]) if "precompute_dir" in init_info else None
     if pre_dir is None or cfg.stage2.precompute_dir:
@@ -182,69 +151,20 @@ def train_stage2(
         partial(_load_corr, dataset, i, s2.precompute, pre_dir, model_hash) for i in range(len(dataset))
     ]
     data2 = Stage2Dataset(dataset, loaders, s2.surface_points, s2.pixels_per_view)
-    run_cfg = cfg.model_dump(mode="json")
-    metrics_log = None
     if out_dir is not None:
-        write_run_header(out_dir, run_cfg, key, dataset.scan_ids)
         write_json(out_dir / "init.json", init_info)
-        metrics_log = MetricsLog(out_dir / "metrics.csv", STAGE2_FIELDS)
-        metrics_log.truncate_after(start)
-    end = total_steps2(cfg, len(dataset), info.world_size)
-    net = ddp.wrap(model, info)
-    sampler = StepSampler(
-        len(dataset), s2.batch_size, s2.passes_per_epoch, tc.seed, start, end, info.rank, info.world_size
-    )
-    loader = DataLoader(data2, batch_sampler=sampler, collate_fn=collate2, num_workers=tc.num_workers)
-    result = TrainResult(model=model, step=start, run_dir=out_dir, stage=2)
-    progress = train_progress(CONSOLE, tc.progress and info.is_main and CONSOLE.is_terminal)
-    t_window, n_window = time.perf_counter(), 0
     model.train()
-    with progress:
-        task = progress.add_task(f"stage 2 ({cfg.name})", total=end, completed=start, rate="-", loss="-")
-        for step, batch in zip(range(start, end), loader):
-            out = net(batch.to(info.device))
-            loss = out["loss"]
-            if ddp.any_across(not bool(torch.isfinite(loss)), info):
-                raise StageError(
-                    "E713",
-                    f"non-finite stage-2 loss at step {step} ({ {k: float(v) for k, v in out.items()} })",
-                    "lower stage2.lr or resume from an earlier checkpoint",
-                )
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            if s2.grad_clip > 0:
-                torch.nn.utils.clip_grad_norm_(model.fine_parameters(), s2.grad_clip)
-            opt.step()
-            model.fine_trained.fill_(True)
-            done = step + 1
-            n_window += 1
-            if done % s2.log_every == 0 or done == end:
-                rate = n_window / max(time.perf_counter() - t_window, 1e-9)
-                names = sorted(out)
-                vals = ddp.mean_across(torch.stack([out[k].detach().float() for k in names]), info).tolist()
-                epoch = sampler.epoch_of(step)
-                result.metrics = {"step": done, "epoch": epoch, "steps_per_s": rate, **dict(zip(names, vals))}
-                if metrics_log is not None:
-                    row = {k: f"{v:.6g}" for k, v in zip(names, vals)}
-                    metrics_log.write(
-                        {
-                            "step": done,
-                            "epoch": epoch,
-                            "steps_per_s": round(rate, 4),
-                            **row,
-                            "time": round(time.time(), 3),
-                        }
-                    )
-                progress.update(task, rate=f"{rate:.2f}", loss=f"{result.metrics['loss']:.4f}")
-                t_window, n_window = time.perf_counter(), 0
-            progress.update(task, completed=done)
-            if out_dir is not None and (done % s2.checkpoint_every == 0 or done == end):
-                result.last_checkpoint = _checkpoint(
-                    out_dir, model, opt, done, run_cfg, key, dataset.scan_ids
-                )
-            result.step = done
-    ddp.barrier(info)
-    return result
+    trainee = Trainee(
+        stage=2,
+        model=model,
+        optimizer=opt,
+        dataset=data2,
+        loss_dict=lambda net, batch, epoch: net(batch),
+        section="stage2",
+        after_step=lambda: model.fine_trained.fill_(True),
+    )
+    record = RunRecord(cfg.model_dump(mode="json"), key, dataset.scan_ids)
+    return run_loop(s2, trainee, tc, info=info, start=start, record=record, out_dir=out_dir)
 
 
 def _load_corr(dataset: Stage1Dataset, i: int, cfg, pre_dir: Path, model_hash: str):

@@ -12,7 +12,6 @@ the scan's surface colours (the reference-code objective's whole-image mean and 
 colour normalisation, :mod:`headprep.model.losses_fine`).
 """
 
-from collections import OrderedDict
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -20,8 +19,8 @@ import torch
 from torch.utils.data import Dataset
 
 from headprep.flame.model import FlameParams
-from headprep.model.ganhead_full import Stage2Batch
-from headprep.train.dataset import FLAME_SIZES, Stage1Dataset
+from headprep.model.batch import Stage2Batch
+from headprep.train.dataset import FLAME_SIZES, LazyCache, Stage1Dataset
 from headprep.train.precompute import Correspondences
 
 CorrSource = Correspondences | Callable[[], Correspondences]
@@ -49,8 +48,7 @@ class Stage2Dataset(Dataset):
         self.base = base
         self.sources = list(correspondences)
         self.surface_points, self.pixels_per_view = surface_points, pixels_per_view
-        self.max_cached = max_cached
-        self._loaded: OrderedDict[int, Correspondences] = OrderedDict()
+        self.loaded = LazyCache(max_cached)
 
     def __len__(self) -> int:
         return len(self.base)
@@ -62,17 +60,14 @@ class Stage2Dataset(Dataset):
     def key(self) -> str:
         return self.base.key()
 
+    @staticmethod
+    def collate(items: list[dict]) -> Stage2Batch:
+        """Items -> a batch (the module's :func:`collate2`)."""
+        return collate2(items)
+
     def correspondences(self, i: int) -> Correspondences:
         src = self.sources[i]
-        if isinstance(src, Correspondences):
-            return src
-        if i in self._loaded:
-            self._loaded.move_to_end(i)
-        else:
-            self._loaded[i] = src()
-            while len(self._loaded) > self.max_cached:
-                self._loaded.popitem(last=False)
-        return self._loaded[i]
+        return src if isinstance(src, Correspondences) else self.loaded.get(i, src)
 
     def __getitem__(self, key: tuple[int, int]) -> dict:
         i, seed = key

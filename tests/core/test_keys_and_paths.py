@@ -13,7 +13,7 @@ from PIL import Image
 from headprep.errors import InputError
 from headprep.pipeline.config import load_config
 from headprep.pipeline.runner import scan_hash, stage_keys
-from headprep.scan.load import file_sha256, load_scan, scan_inputs
+from headprep.scan.load import file_sha256, read_scan, scan_inputs
 from headprep.scan.manifest import (
     SCAN_ID_MAX,
     ScanRow,
@@ -54,7 +54,7 @@ def _key(row, root):
 def test_texture_the_loader_reads_is_in_the_key(tmp_path, icosphere, header_lines, texture):
     (tmp_path / "maps").mkdir()
     obj = _textured_obj(tmp_path, icosphere, header_lines=header_lines, texture=texture)
-    scan = load_scan(obj, scan_id="s", allowed_root=tmp_path)
+    scan = read_scan(obj, scan_id="s", allowed_root=tmp_path)
     assert scan.texture is not None and scan.texture[0, 0, 0] == 200  # it renders with its texture
     inputs = scan_inputs(obj, None, tmp_path)
     assert {f.name for f in inputs.files} == {"s.mtl", texture}
@@ -75,10 +75,10 @@ def test_a_texture_that_appears_later_changes_the_key(tmp_path, icosphere):
     (tmp_path / "s.mtl").write_text("newmtl skin\nmap_Kd later.png\n")
     row = ScanRow(scan_id="s", mesh="s.obj")
     before = scan_hash(row, tmp_path)
-    assert load_scan(obj, allowed_root=tmp_path).texture is None
+    assert read_scan(obj, allowed_root=tmp_path).texture is None
     _png(tmp_path / "later.png", 10)
     assert scan_hash(row, tmp_path) != before
-    assert load_scan(obj, allowed_root=tmp_path).texture is not None
+    assert read_scan(obj, allowed_root=tmp_path).texture is not None
 
 
 def test_manifest_texture_is_in_the_key_and_overrides_the_mtl(tmp_path, icosphere):
@@ -88,7 +88,7 @@ def test_manifest_texture_is_in_the_key_and_overrides_the_mtl(tmp_path, icospher
     row = ScanRow(scan_id="s", mesh="meshes/s.obj", texture="textures/s.png")
     before = scan_hash(row, tmp_path)
     assert scan_hash(ScanRow(scan_id="s", mesh="meshes/s.obj"), tmp_path) != before
-    scan = load_scan(
+    scan = read_scan(
         tmp_path / "meshes/s.obj", texture_path=tmp_path / "textures/s.png", allowed_root=tmp_path
     )
     assert scan.texture[0, 0, 0] == 30 and str((tmp_path / "textures/s.png").resolve()) in scan.files
@@ -108,7 +108,7 @@ def test_files_outside_the_root_are_never_keyed_or_read(tmp_path, icosphere):
         inputs = scan_inputs(root / sub / "s.obj", None, root)
         assert all(f.path.is_relative_to(root.resolve()) for f in inputs.files), sub
         assert inputs.refused, sub
-        scan = load_scan(root / sub / "s.obj", allowed_root=root)
+        scan = read_scan(root / sub / "s.obj", allowed_root=root)
         assert scan.texture is None and any("outside the dataset root" in w for w in scan.warnings)
         assert all(p.startswith(str(root.resolve())) for p in scan.files)
     (root / "a" / "s.mtl").write_text("newmtl skin\nmap_Kd link.png\n")  # a symlink pointing out
@@ -116,7 +116,7 @@ def test_files_outside_the_root_are_never_keyed_or_read(tmp_path, icosphere):
     before = scan_hash(row, root)
     _png(tmp_path / "secret.png", 2, size=4)
     assert scan_hash(row, root) == before
-    assert load_scan(root / "a" / "s.obj", allowed_root=root).texture is None
+    assert read_scan(root / "a" / "s.obj", allowed_root=root).texture is None
 
 
 def test_loader_and_key_agree_on_ply_and_gltf(tmp_path, icosphere):
@@ -146,7 +146,7 @@ def test_loader_and_key_agree_on_ply_and_gltf(tmp_path, icosphere):
         (tmp_path / "p" / "s.ply", 120, "skin map.png"),
         (tmp_path / "g" / "s.gltf", 140, "my tex.png"),
     ):
-        scan = load_scan(mesh_path, allowed_root=tmp_path)
+        scan = read_scan(mesh_path, allowed_root=tmp_path)
         inputs = scan_inputs(mesh_path, None, tmp_path)
         assert scan.texture is not None and scan.texture[0, 0, 0] == value, mesh_path
         assert texture in {f.name for f in inputs.files}

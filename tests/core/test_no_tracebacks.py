@@ -126,7 +126,7 @@ def test_every_count_and_size_of_the_pipeline_config_has_an_upper_bound():
     """Every int field (and every int item of a tuple) is bounded on both sides and every
     variable-length tuple of numbers has a maximum length: no value can ask for unbounded
     memory or time."""
-    from headprep.stages.base import StageConfig
+    from headprep.config_base import StageConfig
 
     def bounded(metadata, *attrs):
         return any(getattr(m, a, None) is not None for m in metadata for a in attrs)

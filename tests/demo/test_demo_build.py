@@ -15,7 +15,7 @@ from headprep.artifacts import load_npz
 from headprep.demo.build import N_HOLES, build_demo
 from headprep.flame.model import FlameParams
 from headprep.flame.standin import make_standin
-from headprep.scan.load import file_sha256, load_scan
+from headprep.scan.load import file_sha256, read_scan
 from headprep.scan.manifest import COLUMNS, read_manifest
 
 N_SCANS = 3  # the shared ``demo_data`` fixture (tests/conftest.py)
@@ -58,7 +58,7 @@ def test_scans_load_textured(demo_data):
         assert isinstance(mesh.visual, trimesh.visual.TextureVisuals)
         assert mesh.visual.material.image is not None
         assert mesh.visual.uv.min() >= 0.0 and mesh.visual.uv.max() <= 1.0
-        scan = load_scan(demo_data / r["mesh"], unit="mm", up="+y", forward="+z")
+        scan = read_scan(demo_data / r["mesh"], unit="mm", up="+y", forward="+z")
         assert scan.texture is not None and scan.texture.ndim == 3 and not scan.warnings
 
 

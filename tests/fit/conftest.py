@@ -84,12 +84,12 @@ def standin():
 def demo(demo_data):
     """[(scan, ground truth)] of the session's demo scans (millimetres)."""
     from headprep.artifacts import load_npz
-    from headprep.scan.load import load_scan
+    from headprep.scan.load import read_scan
 
     out = []
     for gt_path in sorted((demo_data / "ground_truth").glob("*.npz")):
         sid = gt_path.stem
-        scan = load_scan(
+        scan = read_scan(
             demo_data / "scans" / sid / f"{sid}.obj", scan_id=sid, unit="mm", up="+y", forward="+z"
         )
         out.append((scan, load_npz(gt_path)))

@@ -1,6 +1,8 @@
 """fit-flame on bad input (outlier landmarks, too few landmarks, non-heads, NaN, divergence),
 the artifact round trip and the GANHead export of a real fit."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 import trimesh
@@ -90,11 +92,12 @@ def test_save_load_round_trip(demo, fits, standin, tmp_path):
         "qa_fit.png",
     }
     back = ff.Output.load(tmp_path)
-    for name in ff.ARRAY_FIELDS:
-        np.testing.assert_array_equal(getattr(back, name), getattr(out, name))
-    for name in ff.SCALAR_FIELDS + ("flags", "iterations"):
-        assert getattr(back, name) == getattr(out, name)
-    np.testing.assert_array_equal(back.qa_image, out.qa_image)
+    for f in dataclasses.fields(out):
+        a, b = getattr(out, f.name), getattr(back, f.name)
+        if isinstance(a, np.ndarray):
+            np.testing.assert_array_equal(b, a)
+        else:
+            assert b == a or (a != a and b != b), f.name  # NaN == NaN here
     # the PLYs hold float32 vertices (viewing copies; the npz keeps float64)
     ply = trimesh.load(tmp_path / "fitted_scan.ply", process=False)
     np.testing.assert_allclose(ply.vertices, out.vertices_in_scan(), rtol=0, atol=1e-6 * scan.extent)

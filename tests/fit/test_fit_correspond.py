@@ -34,10 +34,10 @@ def test_closest_point_is_the_projection_on_a_convex_mesh():
     d = rng.uniform(1e-4, 5e-3, 300)
     p = c + d[:, None] * triangle_normals(V, F)[f]
     cl = closest_on_mesh(p, V, F)
-    np.testing.assert_array_equal(cl.face, f)
+    np.testing.assert_array_equal(cl.face_id, f)
     np.testing.assert_allclose(cl.dist, d, rtol=0, atol=TOL.f64)
     np.testing.assert_allclose(cl.bary, b, rtol=0, atol=1e-8)
-    np.testing.assert_allclose(np.einsum("nk,nkd->nd", cl.bary, V[F[cl.face]]), c, rtol=0, atol=TOL.f64)
+    np.testing.assert_allclose(np.einsum("nk,nkd->nd", cl.bary, V[F[cl.face_id]]), c, rtol=0, atol=TOL.f64)
 
 
 def _regions(F, excluded=None, lips=None):

@@ -5,7 +5,7 @@ import pytest
 
 from headprep.artifacts import load_npz
 from headprep.flame.standin import make_standin
-from headprep.scan.load import load_scan
+from headprep.scan.load import read_scan
 from headprep.stages import fit_flame as ff
 from headprep.stages import landmarks, render
 
@@ -24,7 +24,7 @@ def test_fit_from_detected_landmarks_recovers_the_true_mesh(demo_data, flame):
     for gt_path in sorted((demo_data / "ground_truth").glob("*.npz")):
         sid = gt_path.stem
         gt = load_npz(gt_path)
-        scan = load_scan(
+        scan = read_scan(
             demo_data / "scans" / sid / f"{sid}.obj", scan_id=sid, unit="mm", up="+y", forward="+z"
         )
         rng = np.random.default_rng(0)

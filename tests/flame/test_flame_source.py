@@ -8,8 +8,8 @@ import pytest
 
 from headprep.errors import FlameFileError
 from headprep.flame import source
+from headprep.flame.config import FlameConfig
 from headprep.flame.source import flame_cache_dir, flame_files_hash, get_flame
-from headprep.pipeline.config import FlameConfig
 
 STANDIN_MISSING = importlib.util.find_spec("headprep.flame.standin") is None
 

@@ -25,7 +25,7 @@ from headprep.geometry.frames import apply
 from headprep.infer.animate import animate, animate_meshes, load_sequence, parse_expression, parse_vector
 from headprep.infer.avatars import load_model, training_avatar
 from headprep.infer.meshes import canonical_avatar, canonical_values, pose_avatar
-from headprep.train.stage2_config import MeshConfig
+from headprep.model.config import MeshConfig
 
 MESH = MeshConfig(resolution=48, coarse_resolution=16)
 SKIN_ATOL = 1e-5

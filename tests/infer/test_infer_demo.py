@@ -30,8 +30,8 @@ from headprep.artifacts import load_npz
 from headprep.demo.run import run_demo
 from headprep.infer.animate import animate_meshes
 from headprep.infer.avatars import load_model, training_avatar
+from headprep.model.config import MeshConfig
 from headprep.scan.manifest import read_manifest
-from headprep.train.stage2_config import MeshConfig
 
 pytestmark = pytest.mark.slow
 

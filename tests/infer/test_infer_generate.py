@@ -10,7 +10,7 @@ from headprep.imaging.qa import read_png
 from headprep.infer.avatars import Avatar, gaussian_rows, sample_avatars, training_avatar
 from headprep.infer.generate import GenerateSettings, generate, write_avatar
 from headprep.infer.meshes import GREY
-from headprep.train.stage2_config import MeshConfig
+from headprep.model.config import MeshConfig
 
 MESH = MeshConfig(resolution=48, coarse_resolution=16)
 SETTINGS = GenerateSettings(n=2, seed=7, mesh=MESH, views=2, size=64)

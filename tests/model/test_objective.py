@@ -25,14 +25,16 @@ import torch.nn.functional as F
 from torch.testing import assert_close
 
 from headprep.flame.model import FlameParams
-from headprep.model import losses, losses_fine
-from headprep.model.config import ModelConfig, TrainConfig
+from headprep.model import losses
+from headprep.model.batch import Stage2Batch
+from headprep.model.config import ModelConfig
 from headprep.model.ganhead import NO_ROOT_LOGIT, GANHead, OutputKey
-from headprep.model.ganhead_full import GANHeadFull, Stage2Batch, with_orient
+from headprep.model.ganhead_full import GANHeadFull, with_orient
 from headprep.model.objective import STAGE1, STAGE1_SWITCHES, STAGE2, STAGE2_SWITCHES
 from headprep.tolerances import TOL
 from headprep.train.dataset import FLAME_SIZES, Stage1Dataset, collate
 from headprep.train.run_config import Stage1RunConfig, load_train_config
+from headprep.train.stage1_config import TrainConfig
 from headprep.train.stage2_config import Stage2Config
 from headprep.train.synthetic import synthetic_scans
 
@@ -97,9 +99,7 @@ def s1(rflame):
 def loss1(s1, pretrain: bool = True, **switch):
     model, batch, cfg, record = s1
     sw = dataclasses.replace(STAGE1["paper"], **switch)
-    out = losses.stage1_loss_dict(
-        model, batch, cfg, pretrain=pretrain, precomputed_targets=False, switches=sw
-    )
+    out = model.get_loss_dict(batch, pretrain=pretrain, precomputed_targets=False, switches=sw)
     return out, record[-1]
 
 
@@ -262,11 +262,11 @@ def test_shape_reg_count(s1):
 def s2(rflame):
     torch.manual_seed(0)
     mcfg = ModelConfig.tiny()
-    tc = TrainConfig.tiny()
+    tc, cfg2 = TrainConfig.tiny(), Stage2Config.tiny()
     models = {}
     for orient in (False, True):
         m = mcfg.model_copy(update={"texture": mcfg.texture.model_copy(update={"global_orient": orient})})
-        models[orient] = GANHeadFull(m, rflame, B, tc)
+        models[orient] = GANHeadFull(m, rflame, B, tc, cfg2)
     perturb(models[False], 2)
     models[True].load_state_dict(models[False].state_dict())
     for m in models.values():
@@ -308,13 +308,13 @@ def s2(rflame):
 
     for m in models.values():
         m.coarse.get_outputs = get_outputs
-    return models, batch, Stage2Config.tiny()
+    return models, batch, cfg2
 
 
 def loss2(s2, orient: bool = False, **switch):
     models, batch, cfg = s2
     sw = dataclasses.replace(STAGE2["paper"], texture_global_orient=orient, **switch)
-    return losses_fine.stage2_loss_dict(models[orient], batch, cfg, switches=sw)
+    return models[orient].get_loss_dict(batch, switches=sw)
 
 
 def weights2(cfg: Stage2Config) -> dict[str, float]:

@@ -76,8 +76,8 @@ def test_bad_corpus_coded_errors_batch_goes_on_cache_clean(corpus, tmp_path):
 
 def test_flame_pickle_that_runs_code_is_refused(corpus, tmp_path):
     from headprep.errors import FlameFileError
+    from headprep.flame.config import FlameConfig
     from headprep.flame.source import get_flame
-    from headprep.pipeline.config import FlameConfig
 
     out, _ = corpus
     marker = out / "flame_evil" / "PWNED"

@@ -9,7 +9,7 @@ import pytest
 import trimesh
 from PIL import Image
 
-from headprep.scan.load import load_scan
+from headprep.scan.load import read_scan
 
 # 90 degrees about x, uniform scale 2.5, then a translation (file units).
 T = trimesh.transformations.rotation_matrix(np.pi / 2, [1, 0, 0])
@@ -53,7 +53,7 @@ def test_gltf_node_transform_is_baked(tmp_path, suffix):
     raw = _raw(path)
     # the file keeps the transform on the node, not in the geometry
     assert not np.allclose(raw.vertices, trimesh.transform_points(raw.vertices, T))
-    scan = load_scan(path, unit="mm")
+    scan = read_scan(path, unit="mm")
     want = trimesh.transform_points(np.asarray(raw.vertices, np.float64), T)
     np.testing.assert_allclose(scan.vertices, want, rtol=0, atol=1e-6)
     np.testing.assert_array_equal(scan.faces, raw.faces)  # a proper rotation keeps the winding
@@ -82,7 +82,7 @@ def test_several_meshes_and_instances_concatenate_in_their_frames(tmp_path):
     scene.export(path)
     loaded = trimesh.load(path, process=False)
     raw = {name: np.asarray(g.vertices, np.float64) for name, g in loaded.geometry.items()}
-    scan = load_scan(path)
+    scan = read_scan(path)
     assert len(scan.vertices) == len(raw["a"]) + 2 * len(raw["b"])
     expect = np.concatenate(
         [trimesh.transform_points(raw["a"], T), raw["b"], trimesh.transform_points(raw["b"], shift)]
@@ -96,7 +96,7 @@ def test_obj_loads_as_before(tmp_path):
     mesh = _textured_sphere()
     mesh.apply_transform(T)
     mesh.export(tmp_path / "s.obj")
-    scan = load_scan(tmp_path / "s.obj")
+    scan = read_scan(tmp_path / "s.obj")
     ref = trimesh.load(tmp_path / "s.obj", process=False)
     assert isinstance(ref, trimesh.Trimesh)
     np.testing.assert_array_equal(scan.vertices, np.asarray(ref.vertices, np.float64))

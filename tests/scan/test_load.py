@@ -3,7 +3,7 @@ import pytest
 import trimesh
 
 from headprep.errors import InputError
-from headprep.scan.load import load_scan, sample_texture
+from headprep.scan.load import read_scan, sample_texture
 
 
 def _write_obj(path, mesh):
@@ -13,7 +13,7 @@ def _write_obj(path, mesh):
 
 def test_load_good_obj(tmp_path, icosphere):
     p = _write_obj(tmp_path / "s.obj", icosphere)
-    s = load_scan(p, scan_id="s", unit="mm")
+    s = read_scan(p, scan_id="s", unit="mm")
     assert s.vertices.shape == icosphere.vertices.shape and s.unit_to_m == 0.001
 
 
@@ -53,7 +53,7 @@ def test_bad_scans_get_coded_errors(tmp_path, icosphere, case, code):
         p = tmp_path / "bad.xyz"
         p.write_text("0 0 0\n")
     with pytest.raises(InputError) as e:
-        load_scan(p, scan_id="scan_42")
+        read_scan(p, scan_id="scan_42")
     assert e.value.code == code
     assert "scan_42" in e.value.message and str(p) in e.value.message
     assert e.value.hint
@@ -84,7 +84,7 @@ def test_mtl_texture_outside_root_is_never_read(tmp_path, icosphere):
     obj += "".join(f"f {a + 1}/{a + 1} {b + 1}/{b + 1} {c + 1}/{c + 1}\n" for a, b, c in m.faces)
     (root / "s.obj").write_text(obj)
     (root / "s.mtl").write_text("newmtl m\nmap_Kd ../secret.png\n")
-    s = load_scan(root / "s.obj", scan_id="s", allowed_root=root)
+    s = read_scan(root / "s.obj", scan_id="s", allowed_root=root)
     assert s.texture is None
     assert any("outside the dataset root" in w for w in s.warnings)
 
@@ -92,5 +92,5 @@ def test_mtl_texture_outside_root_is_never_read(tmp_path, icosphere):
 def test_texture_that_is_not_an_image_loads_untextured(tmp_path, icosphere):
     icosphere.export(tmp_path / "s.obj")
     (tmp_path / "tex.png").write_bytes(b"this is not a png")
-    s = load_scan(tmp_path / "s.obj", scan_id="s", texture_path=tmp_path / "tex.png")
+    s = read_scan(tmp_path / "s.obj", scan_id="s", texture_path=tmp_path / "tex.png")
     assert s.texture is None and any("not an image" in w for w in s.warnings)

@@ -14,7 +14,7 @@ from headprep.demo.build import write_textured_obj
 from headprep.pipeline.config import load_config
 from headprep.pipeline.executors import InProcess
 from headprep.pipeline.runner import run_pipeline, select_rows, stage_keys
-from headprep.scan.load import load_scan
+from headprep.scan.load import read_scan
 from headprep.scan.manifest import read_manifest
 from headprep.stages import fit_flame, get_spec
 
@@ -38,7 +38,7 @@ def dirty_demo(tmp_path_factory):
     build_demo(root, n_scans=1, seed=0)
     m = read_manifest(root / "manifest.csv")
     row = m.sorted_rows()[0]
-    scan = load_scan(m.resolve(row), scan_id=row.scan_id, unit="mm", texture_path=m.resolve(row, "texture"))
+    scan = read_scan(m.resolve(row), scan_id=row.scan_id, unit="mm", texture_path=m.resolve(row, "texture"))
     png = m.resolve(row, "texture").read_bytes()
     truth = np.load(root / "ground_truth" / f"{row.scan_id}.npz")["landmarks3d"]
     V = scan.vertices

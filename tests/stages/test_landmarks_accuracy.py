@@ -10,7 +10,7 @@ from render_testlib import landmark_errors, rng0
 
 from headprep.demo.synthetic_head import astronaut_head
 from headprep.errors import StageError
-from headprep.scan.load import Scan, load_scan
+from headprep.scan.load import Scan, read_scan
 from headprep.stages import landmarks, render
 
 MAX_INNER_IOD = 0.03  # median inner-51 error / outer inter-ocular distance (iBUG 36-45)
@@ -55,7 +55,7 @@ def test_demo_scans_landmarks(demo_data):
     ratios, pooled = [], []
     for row in manifest.sorted_rows():
         tex = manifest.resolve(row, "texture") if row.texture else None
-        scan = load_scan(
+        scan = read_scan(
             manifest.resolve(row),
             scan_id=row.scan_id,
             unit=row.unit,

@@ -8,7 +8,7 @@ import pytest
 from render_testlib import landmark_errors, rng0
 
 from headprep.imaging import backends as rb
-from headprep.scan.load import load_scan
+from headprep.scan.load import read_scan
 from headprep.stages import landmarks, render
 
 pytestmark = pytest.mark.network
@@ -19,7 +19,7 @@ MAX_INNER_MM = 3.5
 
 @pytest.fixture(scope="module")
 def james(james_dir):
-    return load_scan(james_dir / "james.obj", scan_id="james", unit="mm", up=JAMES_UP, forward=JAMES_FORWARD)
+    return read_scan(james_dir / "james.obj", scan_id="james", unit="mm", up=JAMES_UP, forward=JAMES_FORWARD)
 
 
 def _run(scan, **render_kw):

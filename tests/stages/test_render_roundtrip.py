@@ -42,7 +42,9 @@ def test_save_load_round_trip(head_render, tmp_path, keep):
             assert a == b, f.name
     assert sorted(p.name for p in (tmp_path / "a").iterdir()) == FILES
     size = sum(p.stat().st_size for p in (tmp_path / "a").iterdir())
-    assert size < (0.2 if not keep else 0.9) * sum(getattr(out, n).nbytes for n in out._ARRAYS)
+    assert size < (0.2 if not keep else 0.9) * sum(
+        getattr(out, n).nbytes for n in out.array_fields() if getattr(out, n) is not None
+    )
 
 
 def test_depth_codec_error_is_bounded_in_any_unit():

@@ -40,4 +40,4 @@ def test_landmarks_from_a_loaded_render_are_unchanged(head, head_render, head_la
 
 
 def _nbytes(out) -> float:
-    return sum(getattr(out, n).nbytes for n in out._ARRAYS) / 1e6
+    return sum(getattr(out, n).nbytes for n in out.array_fields() if getattr(out, n) is not None) / 1e6

@@ -11,7 +11,7 @@ from headprep.demo.synthetic_head import astronaut_head, write_obj
 from headprep.errors import StageError
 from headprep.geometry.cameras import project
 from headprep.imaging import backends as rb
-from headprep.scan.load import load_scan
+from headprep.scan.load import read_scan
 from headprep.stages import render
 from headprep.tolerances import TOL
 
@@ -175,7 +175,7 @@ def test_vertex_colours_are_rendered(head_scan):
 def test_missing_texture_renders_untextured_and_says_so(tmp_path):
     scan, _ = astronaut_head(8_000)
     obj = write_obj(scan, tmp_path / "head.obj", texture_name="gone.png", write_texture=False)
-    loaded = load_scan(obj, unit="mm", up="+y", forward="+z")
+    loaded = read_scan(obj, unit="mm", up="+y", forward="+z")
     assert loaded.texture is None and loaded.warnings
     out = render.run(render.Config(yaws_deg=(0.0,), pitches_deg=(), image_size=128), {}, loaded, rng=rng0())
     out_dir = tmp_path / "out"

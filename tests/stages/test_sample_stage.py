@@ -9,6 +9,7 @@ from sample_toys import make_case
 
 from headprep.errors import StageError
 from headprep.geometry.frames import apply, flame_to_train
+from headprep.stages import get_spec
 from headprep.stages import sample as sample_stage
 from headprep.tolerances import STORE, TOL
 
@@ -43,7 +44,8 @@ def test_sample_defaults_are_ganhead_values():
     assert (cfg.n_near_face, cfg.n_near_rest, cfg.n_uniform, cfg.n_surface) == (70000, 30000, 100000, 100000)
     assert (cfg.near_sigma, cfg.uniform_bound, cfg.inside_threshold) == (0.01, 1.0, 0.5)
     assert (cfg.n_views, cfg.view_size, cfg.face_region, cfg.surface_sampling) == (9, 256, "z_half", "vertex")
-    assert sample_stage.SPEC.upstream == ("fit-flame",) and sample_stage.SPEC.needs_flame
+    spec = get_spec("sample")
+    assert spec.upstream == ("fit-flame",) and spec.needs_flame and spec.output_cls is sample_stage.Output
 
 
 def test_sample_frames_and_counts(case, small_sample, small_cfg, toy_flame):

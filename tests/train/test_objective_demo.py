@@ -23,7 +23,8 @@ from pathlib import Path
 import pytest
 
 from headprep.demo.build import build_demo
-from headprep.model import losses, losses_fine
+from headprep.model.ganhead import GANHead
+from headprep.model.ganhead_full import GANHeadFull
 from headprep.train.data_sources import run_from_config
 from headprep.train.run_config import load_train_config
 
@@ -68,16 +69,17 @@ def _cfg(demo_cache, runs: Path, objective: str, stage: int):
     )
 
 
-def _recorded(monkeypatch, fn_module, name: str):
+def _recorded(monkeypatch, cls: type):
+    """Record every loss dict ``cls.get_loss_dict`` returns (as floats)."""
     rows = []
-    inner = getattr(fn_module, name)
+    inner = cls.get_loss_dict
 
     def wrapper(*a, **k):
         out = inner(*a, **k)
         rows.append({key: float(v.detach()) for key, v in out.items()})
         return out
 
-    monkeypatch.setattr(fn_module, name, wrapper)
+    monkeypatch.setattr(cls, "get_loss_dict", wrapper)
     return rows
 
 
@@ -97,8 +99,8 @@ def _print(title: str, rows: dict[str, list[dict]]) -> None:
 
 @pytest.mark.slow
 def test_both_objectives_train_on_the_demo(demo_cache, tmp_path, monkeypatch):
-    rec1 = _recorded(monkeypatch, losses, "stage1_loss_dict")
-    rec2 = _recorded(monkeypatch, losses_fine, "stage2_loss_dict")
+    rec1 = _recorded(monkeypatch, GANHead)
+    rec2 = _recorded(monkeypatch, GANHeadFull)
     s1, ckpt = {}, {}
     for obj in ("paper", "reference-code"):
         n0 = len(rec1)

@@ -10,9 +10,9 @@ import pytest
 
 from headprep.infer.avatars import load_model, training_avatar
 from headprep.infer.meshes import canonical_avatar
+from headprep.model.config import MeshConfig
 from headprep.train.run_config import load_train_config
 from headprep.train.stage2 import train_stage2
-from headprep.train.stage2_config import MeshConfig
 
 PIPELINES = Path(__file__).resolve().parents[2] / "pipelines"
 LOSS_ATOL = 1e-3

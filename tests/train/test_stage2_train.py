@@ -11,10 +11,12 @@ from typer.testing import CliRunner
 import headprep.flame.source as source
 from headprep.cli import app
 from headprep.errors import StageError
+from headprep.model.ganhead_full import GANHeadFull
 from headprep.train.checkpoint import load_checkpoint
 from headprep.train.data_sources import build_dataset
 from headprep.train.run_config import load_train_config
-from headprep.train.stage2 import STAGE2_FIELDS, train_stage2
+from headprep.train.runlog import metric_fields
+from headprep.train.stage2 import train_stage2
 
 PIPELINES = Path(__file__).resolve().parents[2] / "pipelines"
 DROP = 0.5  # every image / surface term ends below half its first logged value
@@ -27,7 +29,7 @@ def _rows(run_dir):
 
 def test_losses_fall_and_only_stage2_parts_train(trained):
     rows = _rows(trained.run2)
-    assert list(rows[0]) == list(STAGE2_FIELDS)
+    assert list(rows[0]) == list(metric_fields(GANHeadFull.LOSS_KEYS))
     first, last = rows[0], rows[-1]
     for term in ("loss", "rgb_2d", "normal_2d", "color_3d", "normal_3d"):
         assert float(last[term]) < DROP * float(first[term]), (term, first[term], last[term])

@@ -6,8 +6,9 @@ from pathlib import Path
 import pytest
 
 from headprep.errors import ConfigError
-from headprep.model.config import ModelConfig, TrainConfig
+from headprep.model.config import ModelConfig
 from headprep.train.run_config import Stage1RunConfig, dump_toml, load_train_config
+from headprep.train.stage1_config import TrainConfig
 
 PIPELINES = Path(__file__).resolve().parents[2] / "pipelines"
 

@@ -7,9 +7,9 @@ import pytest
 import torch
 
 from headprep.errors import ContractError
+from headprep.flame.model import FlameParams
 from headprep.geometry.frames import apply, flame_to_train
-from headprep.model.losses import flame_targets_bary
-from headprep.train.dataset import ScanTrainData, Stage1Dataset, StepSampler, collate
+from headprep.train.dataset import FLAME_SIZES, ScanTrainData, Stage1Dataset, StepSampler, collate
 from headprep.train.synthetic import posed_mesh, synthetic_scans
 
 
@@ -80,7 +80,7 @@ def test_flame6_barycentric_targets_match_vertex_attributes(rflame):
     f = model.flame6
     face = torch.tensor([[3, 10]])
     corner = torch.tensor([[[1.0, 0, 0], [0, 0, 1.0]]])  # exactly at a vertex
-    w, P, E = flame_targets_bary(model, face, corner)
+    w, P, E = model.flame6.surface_attributes(face, corner)
     v = f.faces[face][..., [0, 2]].diagonal(dim1=-2, dim2=-1)  # corner 0 of face 3, corner 2 of face 10
     torch.testing.assert_close(w, f.weights[v], rtol=0, atol=1e-7)
     torch.testing.assert_close(
@@ -200,14 +200,14 @@ def test_cache_dataset_end_to_end(rflame, scans, tmp_path):
         update={"data": DataConfig(source="cache", cache_dir=str(tmp_path / "cache"), manifest=str(manifest))}
     )
     ds = cache_dataset(cfg, rflame, with_nn=True)
-    assert ds.scan_ids == ["scan0", "scan1"] and not ds._loaded  # lazy until used
-    ds.max_cached = 1
+    assert ds.scan_ids == ["scan0", "scan1"] and not ds.loaded.keys()  # lazy until used
+    ds.loaded.size = 1
     key = ds.key()
     item = ds[(1, 3)]
     assert item["points"].shape == (cfg.train.points_near + cfg.train.points_uniform, 3)
     assert "nn_face" in item and ds.key() == key
     ds[(0, 3)]
-    assert list(ds._loaded) == [0]  # least recently used scan dropped
+    assert ds.loaded.keys() == [0]  # least recently used scan dropped
     assert torch.equal(ds[(1, 3)]["points"], item["points"])  # reloaded identically
 
 
@@ -220,3 +220,36 @@ def test_nearest_vertex_matches_brute_force():
     full = ((pts[:, :, None] - verts[:, None]) ** 2).sum(-1)
     assert torch.equal(idx, full.argmin(-1))
     torch.testing.assert_close(d2, full.min(-1).values, rtol=0, atol=1e-6)
+
+
+def test_batches_check_their_shapes_when_built():
+    """The jaxtyping batch classes reject a field of the wrong rank or a size that disagrees."""
+    import jaxtyping
+
+    from headprep.model.batch import Stage1Batch, Stage2Batch
+
+    flame = FlameParams(**{k: torch.zeros(2, n, dtype=torch.float64) for k, n in FLAME_SIZES.items()})
+    ok = dict(index=torch.arange(2), points=torch.zeros(2, 5, 3), labels=torch.zeros(2, 5), flame=flame)
+    Stage1Batch(**ok)
+    with pytest.raises(jaxtyping.TypeCheckError):
+        Stage1Batch(**(ok | {"points": torch.zeros(2, 5, 4)}))  # not 3-d points
+    with pytest.raises(jaxtyping.TypeCheckError):
+        Stage1Batch(**(ok | {"labels": torch.zeros(2, 6)}))  # N disagrees with points
+    with pytest.raises(jaxtyping.TypeCheckError):
+        Stage1Batch(**ok, nn_face=torch.zeros(2, 5))  # face ids must be integers
+    f3 = torch.zeros(2, 7, 3)
+    ok2 = dict(
+        index=torch.arange(2),
+        flame=flame,
+        surf_points=f3,
+        surf_normals=f3,
+        surf_colors=f3,
+        view_orient=torch.zeros(2, 3),
+        pix_canonical=torch.zeros(2, 4, 3),
+        pix_rgb=torch.zeros(2, 4, 3),
+        pix_normal=torch.zeros(2, 4, 3),
+        pix_weight=torch.zeros(2, 4),
+    )
+    Stage2Batch(**ok2).to("cpu")
+    with pytest.raises(jaxtyping.TypeCheckError):
+        Stage2Batch(**(ok2 | {"pix_weight": torch.zeros(3, 4)}))  # B disagrees

@@ -12,10 +12,11 @@ import pytest
 import torch
 import torch.multiprocessing as mp
 
+from headprep.flame.toy import random_flame_model
 from headprep.model.ganhead import GANHead
 from headprep.train.dataset import Stage1Dataset, StepSampler
 from headprep.train.run_config import Stage1RunConfig
-from headprep.train.synthetic import random_flame_model, synthetic_scans
+from headprep.train.synthetic import synthetic_scans
 
 WORLD = 2
 STEPS = 3

@@ -5,9 +5,9 @@ from datetime import timedelta
 
 import torch.distributed as dist
 
-from headprep.model.config import TrainConfig
 from headprep.train import ddp
 from headprep.train.run_config import load_train_config
+from headprep.train.stage1_config import TrainConfig
 
 
 def test_init_distributed_passes_the_timeout(monkeypatch):

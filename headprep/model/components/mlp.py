@@ -130,6 +130,24 @@ class ImplicitMLP(nn.Module):
                 elif self.multires > 0 and layer in self.skip_in:
                     lin.weight[:, -(self.d_emb - 3) :] = 0.0  # PE part of the skip concatenation
 
+    @classmethod
+    def from_config(cls, section, out_dim: int, cond_dim: int, **init) -> "ImplicitMLP":
+        """A point MLP (3-d input) sized by a config section with ``width``, ``depth``,
+        ``skip_in``, ``multires``, ``weight_norm`` and ``softplus_beta`` (the geometry,
+        normal and texture sections); ``init``: the initialisation arguments."""
+        return cls(
+            3,
+            out_dim,
+            section.width,
+            section.depth,
+            skip_in=section.skip_in,
+            cond_dim=cond_dim,
+            multires=section.multires,
+            weight_norm=section.weight_norm,
+            softplus_beta=section.softplus_beta,
+            **init,
+        )
+
     def get_out_dim(self) -> int:
         return self.out_dim
 

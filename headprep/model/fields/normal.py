@@ -30,19 +30,8 @@ class NormalField(nn.Module):
 
     def __init__(self, cfg: ModelConfig, shape_feature_dim: int) -> None:
         super().__init__()
-        n = cfg.normal
         self.dim_detail = cfg.dim_detail
-        self.mlp = ImplicitMLP(
-            3,
-            3,
-            n.width,
-            n.depth,
-            skip_in=n.skip_in,
-            cond_dim=cfg.dim_detail + shape_feature_dim,
-            multires=n.multires,
-            weight_norm=n.weight_norm,
-            softplus_beta=n.softplus_beta,
-        )
+        self.mlp = ImplicitMLP.from_config(cfg.normal, 3, cfg.dim_detail + shape_feature_dim)
 
     def get_out_dim(self) -> int:
         return 3

@@ -29,19 +29,13 @@ class OccupancyField(nn.Module):
             leaky_slope=g.leaky_slope,
             const_init_std=g.const_init_std,
         )
-        self.mlp = ImplicitMLP(
-            3,
+        self.mlp = ImplicitMLP.from_config(
+            m,
             1,
-            m.width,
-            m.depth,
-            skip_in=m.skip_in,
-            cond_dim=cfg.feature_dim,
-            multires=m.multires,
+            cfg.feature_dim,
             geometric_init=m.geometric_init,
             last_init="geometric" if m.geometric_init else "default",
             init_bias=m.init_bias,
-            weight_norm=m.weight_norm,
-            softplus_beta=m.softplus_beta,
         )
 
     def get_out_dim(self) -> int:

@@ -36,20 +36,10 @@ class TextureField(nn.Module):
 
     def __init__(self, cfg: ModelConfig, shape_feature_dim: int, normal_feature_dim: int) -> None:
         super().__init__()
-        t = cfg.texture
         self.n_theta = N_POSE + cfg.skinning.n_expr
         self.dim_color = cfg.dim_color
-        self.mlp = ImplicitMLP(
-            3,
-            3,
-            t.width,
-            t.depth,
-            skip_in=t.skip_in,
-            cond_dim=cfg.dim_color + self.n_theta + shape_feature_dim + normal_feature_dim,
-            multires=t.multires,
-            weight_norm=t.weight_norm,
-            softplus_beta=t.softplus_beta,
-        )
+        cond_dim = cfg.dim_color + self.n_theta + shape_feature_dim + normal_feature_dim
+        self.mlp = ImplicitMLP.from_config(cfg.texture, 3, cond_dim)
 
     def get_out_dim(self) -> int:
         return 3
