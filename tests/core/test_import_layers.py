@@ -1,6 +1,6 @@
 """The import graph of ``headprep`` runs one way and has no circles.
 
-Every module belongs to one layer of :data:`LAYERS` (first = top). A module may import
+Every module belongs to one layer of :data:`LAYERS` (first = top; a new top-level module must be placed in one). A module may import
 modules of its own layer or of a layer below; an import of a layer above is an upward
 arrow and fails, and so does any circle (strongly connected set of modules), whatever the
 layers. Every ``import`` counts: module level, inside a function, under ``TYPE_CHECKING``
@@ -30,6 +30,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
         "headprep.geometry",
         "headprep.cache",
         "headprep.artifacts",
+        "headprep.config_base",
         "headprep.errors",
         "headprep.out_folder",
         "headprep.tolerances",
@@ -88,7 +89,8 @@ def layer_of(module: str) -> int:
     best, best_len = None, -1
     for i, layer in enumerate(LAYERS):
         for prefix in layer:
-            hit = module == prefix or module.startswith(prefix + ".")
+            # the root package's own __init__ only: a new top-level module needs a layer
+            hit = module == prefix or (prefix != "headprep" and module.startswith(prefix + "."))
             if hit and len(prefix) > best_len:
                 best, best_len = i, len(prefix)
     if best is None:
@@ -169,6 +171,8 @@ def test_the_checker_sees_a_circle_and_an_upward_arrow():
     assert _cycles(graph) == [["a", "b", "c"]]
     assert layer_of("headprep.stages.render") > layer_of("headprep.train.stage1")
     assert layer_of("headprep.geometry.frames") == layer_of("headprep.errors")
+    with pytest.raises(KeyError):
+        layer_of("headprep.some_new_module")
 
 
 @pytest.mark.parametrize("name", ["headprep.stages.render", "headprep.train.stage1", "headprep.cli"])
