@@ -78,5 +78,10 @@ def test_overfit_one_scan_posed_iou(rflame, tmp_path):
     header = rows[0].split(",")
     assert {"step", "loss", "occ", "flame", "disp", "reg", "steps_per_s"} <= set(header)
     first, last = (dict(zip(header, r.split(","))) for r in (rows[1], rows[-1]))
-    assert float(last["occ"]) < float(first["occ"]) and float(last["flame"]) < float(first["flame"])
+    # the total and the FLAME term fall by far (1.15 -> 0.71, 0.56 -> 0.09 on AMD EPYC); the
+    # occupancy BCE of one logged batch is too noisy to compare two rows (0.55-0.62 here while
+    # the posed IoU climbs 0.30 -> 0.885): the IoU bound above is the occupancy check
+    assert float(last["loss"]) < 0.9 * float(first["loss"]) and float(last["flame"]) < 0.5 * float(
+        first["flame"]
+    )
     assert (res.run_dir / "config.toml").is_file() and (res.run_dir / "checkpoints" / "last.pt").is_file()
