@@ -22,6 +22,14 @@ def test_presets_load_to_the_python_presets():
     assert ref.model.deformer.max_steps == 50 and ref.train.grad_clip == 0.1 and ref.train.lr == 1e-3
 
 
+def test_small_preset_sits_between_tiny_and_reference():
+    tiny, small = Stage1RunConfig.tiny(), load_train_config(PIPELINES / "train_small.toml")
+    ref = load_train_config(PIPELINES / "train_reference.toml")
+    assert small.name == "small" and small.data.source == "cache"
+    for get in (lambda c: c.model.geometry.width, lambda c: c.model.dim_shape, lambda c: c.train.points_near):
+        assert get(tiny) < get(small) < get(ref)
+
+
 def test_overrides_and_errors():
     cfg = load_train_config(
         PIPELINES / "train_tiny.toml",
