@@ -1,10 +1,11 @@
 """The import graph of ``headprep`` runs one way and has no circles.
 
-Every module belongs to one layer of :data:`LAYERS` (first = top; a new top-level module must be placed in one). A module may import
-modules of its own layer or of a layer below; an import of a layer above is an upward
-arrow and fails, and so does any circle (strongly connected set of modules), whatever the
-layers. Every ``import`` counts: module level, inside a function, under ``TYPE_CHECKING``
-(an import inside a function that holds a circle shut is still a circle).
+Every module belongs to one layer of :data:`LAYERS` (first = top; a new top-level module
+must be placed in one). A module may import modules of its own layer or of a layer below;
+an import of a layer above is an upward arrow and fails, and so does any circle (strongly
+connected set of modules), whatever the layers. Every ``import`` counts: module level,
+inside a function, under ``TYPE_CHECKING`` (an import inside a function that holds a
+circle shut is still a circle).
 """
 
 from __future__ import annotations
