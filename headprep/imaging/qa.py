@@ -67,11 +67,14 @@ def contact_sheet(
     return np.asarray(sheet, dtype=np.uint8)
 
 
-def write_png(path, image: np.ndarray) -> None:
+def write_png(path, image: np.ndarray, level: int = 1) -> None:
+    """``image`` as a PNG at zlib ``level`` (default 1: QA images are looked at, not
+    archived; level 1 is ~4x faster than 6)."""
     from PIL import Image
 
-    # fast zlib level: QA images are looked at, not archived (level 1 is ~4x faster than 6)
-    Image.fromarray(np.ascontiguousarray(image, dtype=np.uint8)).save(path, format="PNG", compress_level=1)
+    Image.fromarray(np.ascontiguousarray(image, dtype=np.uint8)).save(
+        path, format="PNG", compress_level=level
+    )
 
 
 def read_png(path) -> np.ndarray:

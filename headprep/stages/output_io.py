@@ -39,6 +39,7 @@ from beartype.door import is_bearable
 
 from headprep.artifacts import load_npz, read_image_stack, read_json, save_npz, write_image_stack, write_json
 from headprep.errors import CacheError, ContractError
+from headprep.imaging.qa import read_png, write_png
 
 OUTPUT_JSON = "output.json"
 ARTIFACT_NPZ = "artifact.npz"
@@ -69,18 +70,10 @@ class Png:
     level: int = 1
 
     def write(self, dir: Path, name: str, value: np.ndarray) -> None:
-        from PIL import Image
-
-        img = Image.fromarray(np.ascontiguousarray(value, dtype=np.uint8))
-        img.save(dir / self.file, format="PNG", compress_level=self.level)
+        write_png(dir / self.file, value, self.level)
 
     def read(self, dir: Path, name: str, arrays: dict) -> np.ndarray | None:
-        from PIL import Image
-
-        if not (dir / self.file).is_file():
-            return None
-        with Image.open(dir / self.file) as im:
-            return np.asarray(im.convert("RGB"), dtype=np.uint8)
+        return read_png(dir / self.file) if (dir / self.file).is_file() else None
 
 
 @dataclass(frozen=True)
