@@ -82,3 +82,21 @@ def read_png(path) -> np.ndarray:
 
     with Image.open(path) as im:
         return np.asarray(im.convert("RGB"), dtype=np.uint8)
+
+
+def legend(sheet: np.ndarray, entries: Sequence[tuple[tuple, str]], cols: int = 4) -> np.ndarray:
+    """``sheet`` with a legend strip under it: a coloured disc and a text per entry."""
+    from PIL import Image, ImageDraw
+
+    row_h, w = 16, sheet.shape[1]
+    cols = max(1, min(cols, len(entries)))
+    rows = (len(entries) + cols - 1) // cols
+    strip = Image.new("RGB", (w, rows * row_h + 6), (16, 16, 16))
+    draw = ImageDraw.Draw(strip)
+    cell = w // cols
+    for i, (colour, text) in enumerate(entries):
+        r, c = divmod(i, cols)
+        x, y = c * cell + 6, r * row_h + 4
+        draw.ellipse([x, y + 2, x + 8, y + 10], fill=colour)
+        draw.text((x + 14, y), text, fill=(230, 230, 230))
+    return np.concatenate([np.asarray(sheet, dtype=np.uint8), np.asarray(strip, dtype=np.uint8)], axis=0)

@@ -5,7 +5,25 @@ Per view: dlib's HOG frontal detector (``upsample``, top-scoring box above
 predictor at sub-pixel precision (:mod:`headprep.imaging.face2d`). Each point is lifted by casting
 its camera ray onto the scan mesh (embree; exact face id + barycentrics) and the views are
 fused per landmark with outlier rejection (:mod:`headprep.stages.lift`). Points are in
-iBUG order: 0-16 jaw line (dlib follows the 2D silhouette there: weak), 17-67 inner.
+iBUG order: 0-16 contour (jaw line), 17-67 inner.
+
+1. **Boxes from geometry.** The views where the detector found a face give a first fusion;
+   its inner landmarks, projected into every other view, give that view's box for the
+   68-point predictor (the detector box's offset and size relative to the projected
+   landmarks, learned on the detected views), so oblique views where HOG finds nothing
+   still vote (``box_source`` 2). Where the detector's box disagrees with the geometric
+   one (IoU below ``box_agree_iou``) the geometric box is used too.
+2. **Contour points** are lifted on each view's silhouette (:mod:`headprep.stages.contour`)
+   and fused only from views within ``contour_max_deg`` of the face's front that agree
+   (:func:`headprep.stages.lift.fuse_contour`); a contour point no view lifts reliably is
+   invalid with a reason (``reason``). The per-view 2D points with the cameras (``K``,
+   ``c2w``) are kept for fits that treat the contour as 2D correspondences.
+3. **Weighted fusion** of the inner points: each view's lift weighs
+   ``cos(surface angle)^facing_power x cos(face angle)^frontal_power`` (x
+   ``geometry_box_weight`` for a box from geometry), robust weighted median, then the
+   weighted mean of the inliers.
+4. ``residual2d``: per view, the pixel distance between the predictor's point and the fused
+   landmark re-projected; on the QA sheet (legend under it).
 
 Detection image: ``image = "auto"`` uses the unlit albedo when the scan has a texture or
 vertex colours and the lit render otherwise.
@@ -30,25 +48,30 @@ from dataclasses import dataclass
 from typing import Annotated, ClassVar, Literal
 
 import numpy as np
-from jaxtyping import Bool, Float64, Int64, UInt8
+from jaxtyping import Bool, Float64, Int8, Int64, UInt8
 from pydantic import Field
 
 from headprep.config_base import StageConfig
 from headprep.errors import ContractError, StageError
 from headprep.geometry.cameras import project
+from headprep.geometry.mesh_sampling import vertex_normals
 from headprep.geometry.raycast import MeshRaycaster
 from headprep.imaging import face2d
-from headprep.imaging.qa import CYAN, GREEN, RED, YELLOW, contact_sheet, draw_points
+from headprep.imaging.qa import CYAN, GREEN, RED, YELLOW, contact_sheet, draw_points, legend
 from headprep.scan import units
 from headprep.scan.load import UNIT_TO_M, Scan
-from headprep.stages import lift
+from headprep.stages import contour, lift
 from headprep.stages.output_io import Png, StageOutput
 
 LOG = logging.getLogger("headprep")
-STAGE_VERSION = 2  # 2: the unit is found here
+STAGE_VERSION = 3  # 2: the unit is found here; 3: boxes from geometry, silhouette contour, weights
 N_LMK = 68
 INNER = np.arange(17, 68)  # iBUG inner points (brows, nose, eyes, mouth)
+CONTOUR = np.arange(17)  # iBUG contour (jaw line)
 ORANGE = (240, 150, 30)
+BLUE = (70, 120, 250)
+MAGENTA = (230, 60, 220)
+DETECTOR, GEOMETRY = 1, 2  # Output.box_source
 QA_TILE = 320  # px per view in qa_landmarks.png
 
 
@@ -82,6 +105,38 @@ class Config(StageConfig):
         "depth of its pixel window by more than this (m): its ray went through a hole",
     )
     hole_window_px: int = Field(8, ge=1, le=256, description="half size (px) of that window")
+    geometry_boxes: bool = Field(
+        True, description="give views without a (or with a disagreeing) detection a box from the 3D landmarks"
+    )
+    box_agree_iou: float = Field(
+        0.3,
+        ge=0.0,
+        le=1.0,
+        description="a detector box with a lower IoU against the geometric box is replaced",
+    )
+    geometry_box_weight: float = Field(
+        0.5, ge=0.0, le=1.0, description="fusion weight factor of a view whose box came from geometry"
+    )
+    facing_power: float = Field(1.0, ge=0.0, le=16.0, description="fusion weight: cos(surface angle)^p")
+    frontal_power: float = Field(8.0, ge=0.0, le=64.0, description="fusion weight: cos(face angle)^p")
+    contour_radius_px: float = Field(
+        8.0, gt=0.0, le=64.0, description="silhouette points within this distance (px) of a contour point"
+    )
+    contour_step_m: float = Field(
+        0.003, gt=0.0, description="a silhouette point must lie this far in front of the ray's own hit (m)"
+    )
+    contour_vis_tol_m: float = Field(
+        0.001, gt=0.0, description="visibility tolerance of a silhouette point (m)"
+    )
+    contour_max_deg: _FacingAngle = Field(
+        25.0, description="contour points are fused from views within this angle of the face's front"
+    )
+    contour_agree_m: float = Field(
+        0.008, gt=0.0, description="near-frontal contour lifts must agree within this distance (m)"
+    )
+    contour_min_views: int = Field(
+        2, ge=1, le=128, description="agreeing near-frontal views for a valid contour point"
+    )
 
 
 @dataclass(frozen=True)
@@ -89,18 +144,22 @@ class Output(StageOutput):
     """68 landmarks of one scan: per-view 2D detections and the fused 3D points."""
 
     STAGE: ClassVar[str] = "landmarks"
-    VERSION: ClassVar[int] = 2
-    READS: ClassVar[tuple[int, ...]] = (1,)  # 1: written before the unit was found here
+    VERSION: ClassVar[int] = 3  # 3: box_source, lift_kind, weight, residual2d, reason, cameras
+    READS: ClassVar[tuple[int, ...]] = ()
     SIDECARS: ClassVar[dict] = {"qa_sheet": Png("qa_landmarks.png")}
 
     scan_id: str
     unit: str  # the scan's unit as found (units.UnitChoice.unit); every length below is in it
     view_names: tuple[str, ...]  # V view names (from render)
-    score: Float64[np.ndarray, " v"]  # dlib detector score of the kept box, NaN = no face
-    detected: Bool[np.ndarray, " v"]
+    score: Float64[np.ndarray, " v"]  # dlib detector score of the kept box, NaN = no detection
+    detected: Bool[np.ndarray, " v"]  # the view has 68 points (from either box)
+    box_source: Int8[np.ndarray, " v"]  # 0 none, 1 dlib's detector, 2 projected 3D landmarks
     box: Int64[np.ndarray, "v 4"]  # face box (left, top, right, bottom) px, 0 = none
     pts2d: Float64[np.ndarray, "v 68 2"]  # iBUG points (u, v) px, pixel centres at integers; NaN = none
-    lift_ok: Bool[np.ndarray, "v 68"]  # ray hit the mesh facing the camera
+    K: Float64[np.ndarray, "v 3 3"]  # the views' intrinsics (from render)
+    c2w: Float64[np.ndarray, "v 4 4"]  # camera-to-scan poses, scan units (from render)
+    lift_ok: Bool[np.ndarray, "v 68"]  # lifted: ray hit facing the camera, or a silhouette point
+    lift_kind: Int8[np.ndarray, "v 68"]  # 0 none, 1 ray hit, 2 silhouette (contour generator)
     lift_points: Float64[np.ndarray, "v 68 3"]  # per-view lifts, scan frame, scan units; 0 = none
     lmk3d: Float64[np.ndarray, "68 3"]  # fused surface points, scan frame, scan units; 0 = not valid
     valid: Bool[np.ndarray, " 68"]
@@ -108,6 +167,10 @@ class Output(StageOutput):
     face_ids: Int64[np.ndarray, " 68"]  # scan face of lmk3d, -1 = not valid
     bary: Float64[np.ndarray, "68 3"]  # barycentrics of lmk3d on face_ids
     used: Bool[np.ndarray, "68 v"]  # views whose lift entered the fused point
+    weight: Float64[np.ndarray, "68 v"]  # each view's share in the fused point (0 = unused)
+    residual2d: Float64[np.ndarray, "v 68"]  # px from pts2d to the re-projected lmk3d; NaN = none
+    view_angle_deg: Float64[np.ndarray, " v"]  # angle between each view and the face's front
+    reason: tuple[str, ...]  # (68,) why a landmark is not valid ("" where valid)
     qa_sheet: UInt8[np.ndarray, "h w 3"]  # contact sheet (saved as qa_landmarks.png only)
     image_kind: str = "unlit"  # "lit" or "unlit": which render dlib saw
     warnings: tuple[str, ...] = ()
@@ -128,6 +191,10 @@ class Output(StageOutput):
             raise ContractError(
                 f"landmarks.Output.view_names of scan {self.scan_id!r}: {len(self.view_names)} names "
                 f"for {len(self.score)} views"
+            )
+        if len(self.reason) != N_LMK or any(bool(r) == bool(ok) for r, ok in zip(self.reason, self.valid)):
+            raise ContractError(
+                f"landmarks.Output.reason of scan {self.scan_id!r}: one reason per invalid landmark"
             )
         if not self.detected.any() or not self.valid.any():
             raise ContractError(f"landmarks.Output of scan {self.scan_id!r}: no detection / no valid point")
@@ -155,11 +222,15 @@ class Output(StageOutput):
         meta.update(
             unit_choice=self.unit_choice.as_dict(),
             n_detected=int(self.detected.sum()),
+            n_detector_boxes=int((self.box_source == DETECTOR).sum()),
+            n_geometry_boxes=int((self.box_source == GEOMETRY).sum()),
             n_valid=int(self.valid.sum()),
+            n_valid_contour=int(self.valid[CONTOUR].sum()),
             inter_ocular=self.inter_ocular if np.isfinite(self.inter_ocular) else None,
             frames={
                 "lmk3d": "scan frame, scan units",
                 "pts2d": "pixels (u, v), centres at integers",
+                "residual2d": "pixels",
                 "order": "iBUG 68 (0-16 jaw, 17-67 inner)",
             },
         )
@@ -210,20 +281,147 @@ def detect_views(images: np.ndarray, masks: np.ndarray, cfg: Config):
     return score, box, pts
 
 
-def _tiles(images, rend, detected, pts2d, fused: lift.Fused, tile: int):
-    """QA tiles (``tile`` px): dlib's points (yellow) and the fused 3D points re-projected
-    (cyan), drawn after resizing so they stay visible."""
-    from PIL import Image
+def _point_box(uv: np.ndarray) -> tuple[np.ndarray, float]:
+    """Centre (2,) and size (max side) of the bounding box of 2D points."""
+    lo, hi = uv.min(axis=0), uv.max(axis=0)
+    return 0.5 * (lo + hi), float(max(hi - lo))
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> float:
+    w = min(a[2], b[2]) - max(a[0], b[0])
+    h = min(a[3], b[3]) - max(a[1], b[1])
+    if w <= 0 or h <= 0:
+        return 0.0
+    inter = float(w * h)
+    area = lambda r: float((r[2] - r[0]) * (r[3] - r[1]))  # noqa: E731
+    return inter / (area(a) + area(b) - inter)
+
+
+def geometry_boxes(rend, points: np.ndarray, det_box: np.ndarray, has_det: np.ndarray) -> np.ndarray | None:
+    """(V, 4) face boxes from 3D landmarks ``points`` (N, 3) projected into every view.
+
+    The detector box's centre offset and size relative to the projected points' bounding
+    box are learned on the views with a detection (median over them) and applied to all
+    views; None when no view can teach it or the points do not project in front of every
+    camera."""
+    rel = []
+    for v in np.flatnonzero(has_det):
+        uv, z = project(rend.K[v], rend.c2w[v], points)
+        if (z <= 0).any():
+            continue
+        c, size = _point_box(uv)
+        b = det_box[v].astype(np.float64)
+        if size <= 0:
+            continue
+        rel.append([*(0.5 * (b[:2] + b[2:]) - c) / size, (b[2] - b[0]) / size, (b[3] - b[1]) / size])
+    if not rel:
+        return None
+    off_u, off_v, w, h = np.median(np.asarray(rel), axis=0)
+    out = np.zeros((len(rend.view_names), 4), dtype=np.int64)
+    size_px = rend.rgb_unlit.shape[2]
+    for v in range(len(out)):
+        uv, z = project(rend.K[v], rend.c2w[v], points)
+        if (z <= 0).any():
+            return None
+        c, size = _point_box(uv)
+        cu, cv = c[0] + off_u * size, c[1] + off_v * size
+        box = np.rint([cu - 0.5 * w * size, cv - 0.5 * h * size, cu + 0.5 * w * size, cv + 0.5 * h * size])
+        out[v] = np.clip(box, 0, size_px - 1).astype(np.int64)
+    return out
+
+
+def _tiles(images, rend, box_source, box, pts2d, fused: lift.Fused, tile: int):
+    """QA tiles (``tile`` px): the predictor's points (yellow; the contour ones orange), the
+    fused 3D points re-projected (cyan; valid contour points magenta) and the face box
+    (white: the detector's, blue: from geometry), drawn after resizing so they stay visible."""
+    from PIL import Image, ImageDraw
 
     for v in range(len(rend.view_names)):
         k = tile / images.shape[2]
         img = np.asarray(Image.fromarray(images[v]).resize((tile, tile), Image.BILINEAR))
-        if detected[v]:
-            img = draw_points(img, (pts2d[v] + 0.5) * k - 0.5, YELLOW, radius=1.6)
-        if fused.valid.any():
-            uv, _ = project(rend.K[v], rend.c2w[v], fused.points[fused.valid])
-            img = draw_points(img, (uv + 0.5) * k - 0.5, CYAN, radius=1.0)
+        if box_source[v]:
+            im = Image.fromarray(img)
+            b = (box[v].astype(np.float64) + 0.5) * k - 0.5
+            ImageDraw.Draw(im).rectangle(
+                list(b), outline=(255, 255, 255) if box_source[v] == DETECTOR else BLUE
+            )
+            img = np.asarray(im)
+            p = (pts2d[v] + 0.5) * k - 0.5
+            img = draw_points(img, p[INNER], YELLOW, radius=1.6)
+            img = draw_points(img, p[CONTOUR], ORANGE, radius=1.6)
+        for idx, colour in ((INNER, CYAN), (CONTOUR, MAGENTA)):
+            ok = idx[fused.valid[idx]]
+            if len(ok):
+                uv, _ = project(rend.K[v], rend.c2w[v], fused.points[ok])
+                img = draw_points(img, (uv + 0.5) * k - 0.5, colour, radius=1.0)
         yield img
+
+
+QA_LEGEND = (
+    (YELLOW, "predictor's 68 points (inner)"),
+    (ORANGE, "predictor's contour points"),
+    (CYAN, "fused 3D landmark, re-projected"),
+    (MAGENTA, "fused contour point (valid)"),
+    (GREEN, "frame: view used (detector box)"),
+    (BLUE, "frame: view used (box from geometry)"),
+    (ORANGE, "frame: points but unused"),
+    (RED, "frame: no face"),
+)
+
+
+def _predict(images: np.ndarray, boxes: np.ndarray, views, cfg: Config, pts2d: np.ndarray) -> None:
+    for v in views:
+        pts2d[v] = face2d.landmarks68(images[v], tuple(int(x) for x in boxes[v]), cfg.subpixel)
+
+
+def _lift_and_fuse(caster, rend, pts2d, has_pts, box_source, cfg, to_units, depth, contour_opts):
+    """Lift every view with points, fuse the inner landmarks (weighted) and the contour."""
+    lifts = lift.lift_views(
+        caster,
+        rend.K,
+        rend.c2w,
+        np.nan_to_num(pts2d),
+        has_pts,
+        cfg.max_angle_deg,
+        depth=depth,
+        mask=rend.mask,
+        hole_tol=cfg.hole_tol_m * to_units,
+        window=cfg.hole_window_px,
+        contour=contour_opts,
+    )
+    centres = rend.c2w[:, :3, 3]
+    box_w = np.where(box_source == GEOMETRY, cfg.geometry_box_weight, 1.0)
+    fuse = lambda w: lift.fuse(  # noqa: E731
+        caster,
+        lifts,
+        cfg.outlier_k,
+        cfg.outlier_floor_m * to_units,
+        cfg.min_views,
+        cfg.backoff_m * to_units,
+        weights=w,
+        index=INNER,
+    )
+    # Facing weights alone first: they give the face's front, which the view weights need.
+    first = fuse(lift.view_weights(lifts, np.zeros(len(centres)), box_w, cfg.facing_power, 0.0))
+    forward = lift.face_forward(first.points, first.valid, centres[has_pts])
+    target = (
+        first.points[INNER][first.valid[INNER]].mean(axis=0) if first.valid[INNER].any() else centres.mean(0)
+    )
+    angles = lift.view_angles(forward, centres, target)
+    fused = fuse(lift.view_weights(lifts, angles, box_w, cfg.facing_power, cfg.frontal_power))
+    if contour_opts is None:
+        return lifts, fused, angles
+    fused = lift.fuse_contour(
+        lifts,
+        caster,
+        CONTOUR,
+        angles,
+        cfg.contour_max_deg,
+        cfg.contour_agree_m * to_units,
+        cfg.contour_min_views,
+        fused,
+    )
+    return lifts, fused, angles
 
 
 def run(
@@ -246,8 +444,8 @@ def run(
     use_lit = cfg.image == "lit" or (cfg.image == "auto" and rend.color_source == "none")
     images = rend.rgb_lit if use_lit else rend.rgb_unlit
     score, box, pts2d = detect_views(images, rend.mask, cfg)
-    detected = np.isfinite(score)
-    if not detected.any():
+    has_det = np.isfinite(score)
+    if not has_det.any():
         where = f" ({scan.source})" if scan.source else ""
         raise StageError(
             "E611",
@@ -258,29 +456,46 @@ def run(
             "and that the scan is a head with the face visible",
         )
     caster = MeshRaycaster(scan.vertices, scan.faces)
-    choice = find_unit(scan, caster, rend, pts2d, detected, cfg)
+    choice = find_unit(scan, caster, rend, pts2d, has_det, cfg)
     to_units = 1.0 / choice.m_per_unit
     depth = rend.depth.astype(np.float64)  # scan units
-    lifts = lift.lift_views(
-        caster,
-        rend.K,
-        rend.c2w,
-        np.nan_to_num(pts2d),
-        detected,
-        cfg.max_angle_deg,
-        depth=depth,
-        mask=rend.mask,
-        hole_tol=cfg.hole_tol_m * to_units,
-        window=cfg.hole_window_px,
+    box_source = np.where(has_det, DETECTOR, 0).astype(np.int8)
+    # First pass without the contour: the inner points give the boxes from geometry and
+    # the region of the head where the outlines are looked for.
+    _, fused, _ = _lift_and_fuse(caster, rend, pts2d, has_det, box_source, cfg, to_units, depth, None)
+    inner = fused.points[INNER][fused.valid[INNER]]
+    if cfg.geometry_boxes and len(inner) >= 6:
+        geo = geometry_boxes(rend, inner, box, has_det)
+        if geo is not None:
+            redo = [
+                v
+                for v in range(len(box))
+                if rend.mask[v].any() and (not has_det[v] or _iou(box[v], geo[v]) < cfg.box_agree_iou)
+            ]
+            box[redo] = geo[redo]
+            box_source[redo] = GEOMETRY
+            _predict(images, box, redo, cfg, pts2d)
+    contour_opts = None
+    if len(inner):
+        centre = inner.mean(axis=0)
+        reach = 2.0 * np.linalg.norm(inner - centre, axis=1).max()
+        region = np.flatnonzero(
+            np.linalg.norm(scan.vertices[scan.faces].mean(axis=1) - centre, axis=1) <= reach
+        )
+        bnd = contour.boundary(scan.faces[region])
+        contour_opts = lift.ContourOptions(
+            CONTOUR,
+            vertex_normals(scan.vertices, scan.faces[region]),  # zero off the region: unused
+            cfg.contour_radius_px,
+            cfg.contour_step_m * to_units,
+            cfg.contour_vis_tol_m * to_units,
+            contour.Boundary(bnd.edges, region[bnd.face_id]),
+            region,
+        )
+    lifts, fused, angles = _lift_and_fuse(
+        caster, rend, pts2d, box_source > 0, box_source, cfg, to_units, depth, contour_opts
     )
-    fused = lift.fuse(
-        caster,
-        lifts,
-        cfg.outlier_k,
-        cfg.outlier_floor_m * to_units,
-        cfg.min_views,
-        cfg.backoff_m * to_units,
-    )
+    detected = box_source > 0
     if not fused.valid.any():
         raise StageError(
             "E612",
@@ -288,34 +503,29 @@ def run(
             "landmark ray hit the mesh facing the camera",
             "check that the render output is of this scan's geometry (rerun render)",
         )
+    residual = np.full((len(box), N_LMK), np.nan)
+    for v in np.flatnonzero(detected):
+        uv, _ = project(rend.K[v], rend.c2w[v], fused.points)
+        residual[v, fused.valid] = np.linalg.norm(uv - pts2d[v], axis=1)[fused.valid]
     warnings = []
     if choice.flags:
         warnings.append(f"{choice.describe()}: {', '.join(choice.flags)}")
     if (~fused.valid[INNER]).any():
         warnings.append(f"{int((~fused.valid[INNER]).sum())} inner landmarks could not be lifted")
-    # Frame: green = view used by the fusion, orange = face found but unused, red = no face.
-    sheet = contact_sheet(
-        list(_tiles(images, rend, detected, pts2d, fused, QA_TILE)),
-        [
-            f"{n} " + (f"s={score[v]:.2f} used {int(fused.used[:, v].sum())}" if detected[v] else "no face")
-            for v, n in enumerate(rend.view_names)
-        ],
-        [
-            GREEN if fused.used[:, v].any() else (ORANGE if detected[v] else RED)
-            for v in range(len(rend.view_names))
-        ],
-        tile=QA_TILE,
-        cols=4,
-    )
+    sheet = _sheet(images, rend, box_source, box, pts2d, fused, score, residual)
     return Output(
         scan_id=scan.scan_id,
         unit=choice.unit,
         view_names=tuple(rend.view_names),
         score=score,
         detected=detected,
+        box_source=box_source,
         box=box,
         pts2d=pts2d,
+        K=np.asarray(rend.K, dtype=np.float64),
+        c2w=np.asarray(rend.c2w, dtype=np.float64),
         lift_ok=lifts.ok & detected[:, None],
+        lift_kind=np.where(detected[:, None], lifts.kind, 0).astype(np.int8),
         lift_points=np.where(lifts.hit[..., None], lifts.points, 0.0),
         lmk3d=fused.points,
         valid=fused.valid,
@@ -323,6 +533,10 @@ def run(
         face_ids=fused.face_id,
         bary=fused.bary,
         used=fused.used,
+        weight=fused.weight,
+        residual2d=residual,
+        view_angle_deg=angles,
+        reason=fused.reason,
         qa_sheet=sheet,
         image_kind="lit" if use_lit else "unlit",
         warnings=tuple(warnings),
@@ -331,6 +545,33 @@ def run(
         declared_unit=choice.declared,
         unit_estimate=choice.estimate,
     )
+
+
+def _sheet(images, rend, box_source, box, pts2d, fused, score, residual) -> np.ndarray:
+    """The QA contact sheet with its legend under it."""
+
+    def label(v: int, name: str) -> str:
+        if not box_source[v]:
+            return f"{name} no face"
+        src = f"s={score[v]:.2f}" if box_source[v] == DETECTOR else "geom box"
+        r = residual[v][np.isfinite(residual[v])]
+        res = f" r={np.median(r):.1f}px" if len(r) else ""
+        return f"{name} {src} used {int(fused.used[:, v].sum())}{res}"
+
+    def frame(v: int):
+        if fused.used[:, v].any():
+            return GREEN if box_source[v] == DETECTOR else BLUE
+        return ORANGE if box_source[v] else RED
+
+    n = len(rend.view_names)
+    sheet = contact_sheet(
+        list(_tiles(images, rend, box_source, box, pts2d, fused, QA_TILE)),
+        [label(v, name) for v, name in enumerate(rend.view_names)],
+        [frame(v) for v in range(n)],
+        tile=QA_TILE,
+        cols=4,
+    )
+    return legend(sheet, QA_LEGEND)
 
 
 def find_unit(scan: Scan, caster, rend, pts2d, detected, cfg: Config) -> units.UnitChoice:

@@ -8,11 +8,22 @@ A helper of the ``landmarks`` stage (not a stage itself: no ``SPEC``).
   lift whose depth disagrees with the median rendered depth around its pixel by more than
   a tolerance, or that lands on the back of a face (for the mesh's dominant winding), went
   through a hole and is dropped.
-- **Fuse** (per landmark): candidates are the views that detected the face, whose ray hit
-  the mesh, and where the surface faces the camera (angle between the face normal and the
-  reversed ray below ``max_angle_deg``). The component-wise median of the candidates is
-  the first estimate; candidates farther than ``max(k * median distance, floor)`` from it
-  are outliers; the median of the inliers is the fused point.
+- **Contour landmarks** (the jaw line, given as ``contour``): where the 2D point sits on a
+  depth edge (the ray misses, or passes a front surface and hits the neck behind), the
+  lift is the visible point of the view's contour generator nearest to it
+  (:mod:`headprep.stages.contour`); ``kind`` records which (1 ray hit, 2 silhouette).
+- **Fuse** (per inner landmark): candidates are the views that have 68 points, whose ray
+  hit the mesh, and where the surface faces the camera (angle between the face normal and
+  the reversed ray below ``max_angle_deg``). Each candidate has a weight (how frontal the
+  surface is there for that view, how frontal the face is, where the view's box came
+  from: :func:`view_weights`). The weighted component-wise median is the first estimate;
+  candidates farther than ``max(k * weighted median distance, floor)`` from it are
+  outliers; the weighted mean of the inliers is the fused point.
+- **Fuse contour** (:func:`fuse_contour`): silhouette lifts differ from view to view (each
+  view has its own outline), so only views within ``max_deg`` of the face's forward
+  direction count, and at least ``min_views`` of them must agree within ``agree``; the
+  fused point is the inlier lift nearest to their mean. Otherwise the point is invalid
+  with a reason.
 - **Re-project**: the fused point is moved onto the surface by casting from it, backed off
   towards the inlier cameras, along their mean viewing direction; when that misses (or
   lands far away) the inlier lift nearest to the fused point is used. The output point is
@@ -27,6 +38,9 @@ import numpy as np
 
 from headprep.geometry.cameras import pixel_rays
 from headprep.geometry.raycast import MeshRaycaster
+from headprep.stages.contour import Boundary, silhouette_lifts
+
+RAY, SILHOUETTE = 1, 2  # Lifts.kind
 
 
 @dataclass(frozen=True)
@@ -38,8 +52,24 @@ class Lifts:
     points: np.ndarray  # (V, L, 3) float64 surface points, scan frame (0 where no hit)
     face_id: np.ndarray  # (V, L) int64, -1 where no hit
     bary: np.ndarray  # (V, L, 3) float64
-    cos_view: np.ndarray  # (V, L) float64 |normal . ray|
+    cos_view: np.ndarray  # (V, L) float64 |normal . ray| (0 for silhouette lifts)
     rays: np.ndarray  # (V, L, 3) unit ray directions, scan frame
+    kind: np.ndarray  # (V, L) int8: 0 no lift, RAY (1), SILHOUETTE (2)
+
+
+@dataclass(frozen=True)
+class ContourOptions:
+    """How the contour landmarks are lifted (:mod:`headprep.stages.contour`)."""
+
+    index: np.ndarray  # landmark ids lifted with the silhouette rule (iBUG 0-16)
+    normals: np.ndarray  # (N, 3) vertex normals of the mesh
+    radius_px: float
+    step: float  # scan units
+    vis_tol: float  # scan units
+    boundary: Boundary | None = None  # the open edges of the region
+    region: np.ndarray | None = (
+        None  # face ids searched for outlines (None: all) of the mesh (its open edges are outlines too)
+    )
 
 
 def face_normals(vertices: np.ndarray, faces: np.ndarray, face_id: np.ndarray) -> np.ndarray:
@@ -73,6 +103,7 @@ def lift_views(
     mask: np.ndarray | None = None,
     hole_tol: float = np.inf,
     window: int = 3,
+    contour: ContourOptions | None = None,
 ) -> Lifts:
     """Cast every view's landmark rays (``pts2d`` (V, L, 2) pixels) onto the mesh.
 
@@ -80,7 +111,8 @@ def lift_views(
     than ``hole_tol`` behind (or in front of) the median depth of its pixel window is
     refused: its ray went through a hole in the scan (e.g. an eye corner reading the
     inside of the skull). Hits on back faces (for this mesh's dominant winding) are refused
-    for the same reason.
+    for the same reason. With ``contour``, those landmarks get silhouette lifts where
+    their 2D point sits on a depth edge (module docstring).
     """
     n_views, n_lmk = pts2d.shape[:2]
     shape = (n_views, n_lmk)
@@ -90,6 +122,8 @@ def lift_views(
     bary = np.zeros((*shape, 3))
     facing = np.zeros(shape)  # -(face normal . ray): > 0 where the face's front is seen
     rays = np.zeros((*shape, 3))
+    sil = []  # (view, SilhouetteLifts) of the contour landmarks
+    raw = np.zeros(shape, dtype=bool)  # the ray hit, before the hole test
     for v in range(n_views):
         if not detected[v]:
             continue
@@ -98,9 +132,29 @@ def lift_views(
         rays[v] = dirs
         hit[v] = hits.hit
         points[v], face_id[v], bary[v] = hits.points, hits.face_id, hits.bary
+        if contour is not None:
+            ix = contour.index
+            sil.append(
+                (
+                    v,
+                    silhouette_lifts(
+                        caster,
+                        contour.normals,
+                        K[v],
+                        c2w[v],
+                        pts2d[v, ix],
+                        hits.t[ix],
+                        hits.hit[ix],
+                        contour.radius_px,
+                        contour.step,
+                        contour.vis_tol,
+                    ),
+                )
+            )
         if hits.hit.any():
             n = face_normals(caster.vertices, caster.faces, hits.face_id[hits.hit])
             facing[v, hits.hit] = -np.einsum("nd,nd->n", n, dirs[hits.hit])
+        raw[v] = hits.hit
         if depth is not None and np.isfinite(hole_tol):
             z_hit = hits.t * (dirs @ c2w[v][:3, 2])
             z_win = window_depth(depth[v], mask[v], pts2d[v], window)
@@ -112,7 +166,22 @@ def lift_views(
     hit &= sign * facing > 0
     cos_view = np.abs(facing)
     ok = hit & (cos_view >= np.cos(np.deg2rad(max_angle_deg)))
-    return Lifts(ok, hit, points, face_id, bary, cos_view, rays)
+    if contour is not None:
+        # A contour point's own ray hit stands where no front surface lies before it: it
+        # is near the outline, so neither the facing angle nor the window depth (which
+        # mixes the face and what lies behind it) can judge it; only a back-face hit fails.
+        ix = contour.index
+        front = raw[:, ix] & (sign * facing[:, ix] > 0)
+        hit[:, ix] = front
+        ok[:, ix] = front
+    kind = np.where(ok, RAY, 0).astype(np.int8)
+    for v, s in sil:
+        ix = contour.index[s.found]
+        ok[v, ix] = hit[v, ix] = True
+        points[v, ix], face_id[v, ix], bary[v, ix] = s.points[s.found], s.face_id[s.found], s.bary[s.found]
+        cos_view[v, ix] = 0.0
+        kind[v, ix] = SILHOUETTE
+    return Lifts(ok, hit, points, face_id, bary, cos_view, rays, kind)
 
 
 @dataclass(frozen=True)
@@ -125,6 +194,54 @@ class Fused:
     face_id: np.ndarray  # (L,) int64, -1 where not valid
     bary: np.ndarray  # (L, 3)
     used: np.ndarray  # (L, V) bool, views whose lift was an inlier
+    weight: np.ndarray  # (L, V) the weight each used view had in the fused point (0 = unused)
+    reason: tuple[str, ...]  # (L,) why a landmark is not valid ("" where valid)
+
+
+def _weighted_median(x: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Component-wise weighted median of (N, D) ``x`` (lower median on a tie)."""
+    out = np.zeros(x.shape[1])
+    for d in range(x.shape[1]):
+        o = np.argsort(x[:, d], kind="stable")
+        c = np.cumsum(w[o])
+        out[d] = x[o[np.searchsorted(c, 0.5 * c[-1])], d]
+    return out
+
+
+def face_forward(points: np.ndarray, valid: np.ndarray, centres: np.ndarray) -> np.ndarray | None:
+    """Unit forward direction of the face from fused inner landmarks: the normal of the
+    plane through the outer eye corners (36, 45) and the mouth corners (48, 54), turned
+    towards the cameras; None when one of them is missing."""
+    if not valid[[36, 45, 48, 54]].all():
+        return None
+    eyes = 0.5 * (points[36] + points[45])
+    mouth = 0.5 * (points[48] + points[54])
+    n = np.cross(points[45] - points[36], mouth - eyes)
+    norm = np.linalg.norm(n)
+    if norm == 0:
+        return None
+    n /= norm
+    return n if n @ (centres.mean(axis=0) - eyes) >= 0 else -n
+
+
+def view_angles(forward: np.ndarray | None, centres: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """(V,) degrees between each camera's direction from ``target`` and ``forward`` (0 when
+    the forward direction is unknown: every view counts as frontal)."""
+    if forward is None:
+        return np.zeros(len(centres))
+    d = centres - target
+    cos = (d @ forward) / np.linalg.norm(d, axis=1)
+    return np.rad2deg(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
+def view_weights(
+    lifts: Lifts, angles_deg: np.ndarray, box_weight: np.ndarray, facing_power: float, frontal_power: float
+) -> np.ndarray:
+    """(V, L) fusion weights: cos(surface angle)^facing_power x cos(face angle)^frontal_power
+    x the view's box weight (1 for the detector's box, less for a box from geometry)."""
+    frontal = np.clip(np.cos(np.deg2rad(angles_deg)), 0.0, 1.0) ** frontal_power
+    facing = np.where(lifts.kind == SILHOUETTE, 1.0, lifts.cos_view**facing_power)  # an outline: no angle
+    return facing * (frontal * box_weight)[:, None]
 
 
 def fuse(
@@ -134,38 +251,109 @@ def fuse(
     outlier_floor: float,
     min_views: int,
     backoff: float,
+    weights: np.ndarray | None = None,
+    index: np.ndarray | None = None,
 ) -> Fused:
-    """Robust per-landmark fusion (see the module docstring). Lengths in scan units."""
+    """Robust weighted per-landmark fusion of the landmarks ``index`` (default all; the
+    rest stay invalid); see the module docstring. Lengths in scan units."""
     n_views, n_lmk = lifts.ok.shape
-    points = np.zeros((n_lmk, 3))
-    valid = np.zeros(n_lmk, dtype=bool)
-    spread = np.zeros(n_lmk)
-    face_id = np.full(n_lmk, -1, dtype=np.int64)
-    bary = np.zeros((n_lmk, 3))
-    used = np.zeros((n_lmk, n_views), dtype=bool)
-    for k in range(n_lmk):
-        views = np.flatnonzero(lifts.ok[:, k])
-        if len(views) < min_views or len(views) == 0:
+    w_all = np.ones((n_views, n_lmk)) if weights is None else weights
+    out = _empty(n_lmk, n_views)
+    for k in range(n_lmk) if index is None else index:
+        views = np.flatnonzero(lifts.ok[:, k] & (w_all[:, k] > 0))
+        if len(views) < max(min_views, 1):
+            out["reason"][k] = f"lifted in {len(views)} views (needs {max(min_views, 1)})"
             continue
-        cand = lifts.points[views, k]
-        med = np.median(cand, axis=0)
+        cand, w = lifts.points[views, k], w_all[views, k]
+        med = _weighted_median(cand, w)
         dist = np.linalg.norm(cand - med, axis=1)
-        inl = dist <= max(outlier_k * np.median(dist), outlier_floor)
+        inl = dist <= max(outlier_k * _weighted_median(dist[:, None], w)[0], outlier_floor)
         if inl.sum() < min_views:
+            out["reason"][k] = f"{int(inl.sum())} of {len(views)} views agree (needs {min_views})"
             continue
-        views, cand = views[inl], cand[inl]
-        fused = np.median(cand, axis=0)
-        used[k, views] = True
-        spread[k] = float(np.sqrt(np.mean(np.sum((cand - fused) ** 2, axis=1))))
+        views, cand, w = views[inl], cand[inl], w[inl]
+        fused = (w[:, None] * cand).sum(0) / w.sum()
+        out["used"][k, views] = True
+        out["weight"][k, views] = w / w.sum()
+        out["spread"][k] = float(np.sqrt(np.average(np.sum((cand - fused) ** 2, axis=1), weights=w)))
         # Re-project onto the surface along the inliers' mean viewing direction.
-        d = lifts.rays[views, k].mean(0)
+        d = (w[:, None] * lifts.rays[views, k]).sum(0)
         d /= np.linalg.norm(d)
         h = caster.cast(fused - backoff * d, d[None])
         if h.hit[0] and abs(h.t[0] - backoff) <= backoff:
-            face_id[k], bary[k] = h.face_id[0], h.bary[0]
+            fid, b = h.face_id[0], h.bary[0]
         else:
             j = int(np.argmin(np.linalg.norm(cand - fused, axis=1)))
-            face_id[k], bary[k] = lifts.face_id[views[j], k], lifts.bary[views[j], k]
-        points[k] = bary[k] @ caster.vertices[caster.faces[face_id[k]]]
-        valid[k] = True
-    return Fused(points, valid, spread, face_id, bary, used)
+            fid, b = lifts.face_id[views[j], k], lifts.bary[views[j], k]
+        _set(out, k, caster, fid, b)
+    return _done(out)
+
+
+def fuse_contour(
+    lifts: Lifts,
+    caster: MeshRaycaster,
+    index: np.ndarray,
+    angles_deg: np.ndarray,
+    max_deg: float,
+    agree: float,
+    min_views: int,
+    into: Fused,
+) -> Fused:
+    """Fuse the contour landmarks ``index`` into ``into`` (module docstring): views within
+    ``max_deg`` of the face's forward direction, ``min_views`` of them within ``agree``
+    (scan units) of their median; the fused point is the inlier lift nearest to the
+    inliers' mean (an exact surface point of one view)."""
+    out = {
+        f: np.array(getattr(into, f))
+        for f in ("points", "valid", "spread", "face_id", "bary", "used", "weight")
+    }
+    out["reason"] = list(into.reason)
+    frontal = angles_deg <= max_deg
+    for k in index:
+        views = np.flatnonzero(lifts.ok[:, k] & frontal)
+        if len(views) < min_views:
+            out["reason"][k] = (
+                f"contour: lifted in {len(views)} views within {max_deg:g} deg of the face's front "
+                f"(needs {min_views})"
+            )
+            continue
+        cand = lifts.points[views, k]
+        inl = np.linalg.norm(cand - np.median(cand, axis=0), axis=1) <= agree
+        if inl.sum() < min_views:
+            out["reason"][k] = (
+                f"contour: {int(inl.sum())} of {len(views)} near-frontal lifts agree within "
+                f"{agree:.3g} units (needs {min_views})"
+            )
+            continue
+        views, cand = views[inl], cand[inl]
+        mean = cand.mean(axis=0)
+        j = int(np.argmin(np.linalg.norm(cand - mean, axis=1)))
+        out["used"][k, views] = True
+        out["weight"][k, views] = 1.0 / len(views)
+        out["spread"][k] = float(np.sqrt(np.mean(np.sum((cand - mean) ** 2, axis=1))))
+        _set(out, k, caster, lifts.face_id[views[j], k], lifts.bary[views[j], k])
+    return _done(out)
+
+
+def _empty(n_lmk: int, n_views: int) -> dict:
+    return {
+        "points": np.zeros((n_lmk, 3)),
+        "valid": np.zeros(n_lmk, dtype=bool),
+        "spread": np.zeros(n_lmk),
+        "face_id": np.full(n_lmk, -1, dtype=np.int64),
+        "bary": np.zeros((n_lmk, 3)),
+        "used": np.zeros((n_lmk, n_views), dtype=bool),
+        "weight": np.zeros((n_lmk, n_views)),
+        "reason": ["not fused"] * n_lmk,
+    }
+
+
+def _set(out: dict, k: int, caster: MeshRaycaster, fid: int, b: np.ndarray) -> None:
+    out["face_id"][k], out["bary"][k] = fid, b
+    out["points"][k] = b @ caster.vertices[caster.faces[fid]]
+    out["valid"][k] = True
+    out["reason"][k] = ""
+
+
+def _done(out: dict) -> Fused:
+    return Fused(**{**out, "reason": tuple(out["reason"])})

@@ -15,6 +15,7 @@ from headprep.stages import landmarks, render
 
 MAX_INNER_IOD = 0.03  # median inner-51 error / outer inter-ocular distance (iBUG 36-45)
 MAX_SCAN_INNER_IOD = 0.04  # the same, for the worst single demo scan
+MAX_CONTOUR_IOD = 0.10  # median error of the valid contour points / IOD, every demo scan
 
 
 def _run(scan, render_cfg=None, lmk_cfg=None):
@@ -52,7 +53,7 @@ def test_demo_scans_landmarks(demo_data):
     from headprep.scan.manifest import read_manifest
 
     manifest = read_manifest(demo_data / "manifest.csv")
-    ratios, pooled = [], []
+    ratios, pooled, contour = [], [], []
     for row in manifest.sorted_rows():
         tex = manifest.resolve(row, "texture") if row.texture else None
         scan = read_scan(
@@ -73,10 +74,29 @@ def test_demo_scans_landmarks(demo_data):
             f"detected {int(out.detected.sum())}/{len(out.detected)}"
         )
         ratios.append(inner / iod)
-        pooled.append(np.linalg.norm(out.lmk3d - truth, axis=1)[17:] / iod)
+        err = np.linalg.norm(out.lmk3d - truth, axis=1) / iod
+        pooled.append(err[17:])
+        jv = out.valid[:17]
+        print(
+            f"    contour: valid {int(jv.sum())}/17, valid median {100 * np.median(err[:17][jv]):.1f} % IOD; "
+            f"most frontal view {out.view_angle_deg.min():.0f} deg; boxes {out.box_source.tolist()}; "
+            f"invalid: {sorted(set(r for r in out.reason if r))}"
+        )
+        contour.append((int(jv.sum()), float(np.median(err[:17][jv])), float(out.view_angle_deg.min())))
+        # Every view with the head in it has 68 points (a box from geometry where HOG misses).
+        assert out.detected.all() and (out.box_source > 0).all()
+        assert np.isfinite(out.residual2d[:, out.valid]).all()
+        assert all(bool(r) != bool(ok) for r, ok in zip(out.reason, out.valid))
     print(f"demo pooled inner-51 median {100 * np.median(np.concatenate(pooled)):.2f} % IOD")
     assert np.median(np.concatenate(pooled)) <= MAX_INNER_IOD
     assert max(ratios) <= MAX_SCAN_INNER_IOD
+    # Contour points marked valid lie within 10 % IOD (median) on every scan; a scan that
+    # faces a camera within 10 deg has at least 12 of 17 valid (measured on 8 demo scans:
+    # valid medians 5.2-9.1 %, 10-15 valid; demo001, 12 deg off, has 5).
+    for n_valid, med, angle in contour:
+        assert med <= MAX_CONTOUR_IOD
+        if angle <= 10.0:
+            assert n_valid >= 12
 
 
 def test_same_landmarks_in_every_unit_and_axis_frame(head):
