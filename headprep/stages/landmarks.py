@@ -12,7 +12,9 @@ iBUG order: 0-16 contour (jaw line), 17-67 inner.
    68-point predictor (the detector box's offset and size relative to the projected
    landmarks, learned on the detected views), so oblique views where HOG finds nothing
    still vote (``box_source`` 2). Where the detector's box disagrees with the geometric
-   one (IoU below ``box_agree_iou``) the geometric box is used too.
+   one (IoU below ``box_agree_iou``) the geometric box is used too. When HOG finds no face
+   in any view, dlib's CNN detector is tried (``cnn_fallback``; ``box_source`` 3; ~1.7 s
+   a view, so never by default on views HOG handles).
 2. **Contour points** are lifted on each view's silhouette (:mod:`headprep.stages.contour`)
    and fused only from views within ``contour_max_deg`` of the face's front that agree
    (:func:`headprep.stages.lift.fuse_contour`); a contour point no view lifts reliably is
@@ -35,7 +37,7 @@ compared with the declared unit (``unit_source``, ``flags``). The lengths of the
 (``*_m``) are converted with that unit, and every later stage works in it.
 
 Error codes:
-    E611 no view has a face (names the scan and the views tried).
+    E611 no view has a face, for HOG nor for the CNN fallback (names the scan and the views tried).
     E615 ``unit = "auto"`` and no view lifted both outer eye corners (the unit cannot be found).
     E612 faces were found but no landmark ray hit the mesh where it faces the camera.
     E613 the render output does not belong to this scan (id or mesh size differ).
@@ -71,7 +73,7 @@ CONTOUR = np.arange(17)  # iBUG contour (jaw line)
 ORANGE = (240, 150, 30)
 BLUE = (70, 120, 250)
 MAGENTA = (230, 60, 220)
-DETECTOR, GEOMETRY = 1, 2  # Output.box_source
+DETECTOR, GEOMETRY, CNN = 1, 2, 3  # Output.box_source
 QA_TILE = 320  # px per view in qa_landmarks.png
 
 
@@ -105,6 +107,10 @@ class Config(StageConfig):
         "depth of its pixel window by more than this (m): its ray went through a hole",
     )
     hole_window_px: int = Field(8, ge=1, le=256, description="half size (px) of that window")
+    cnn_fallback: bool = Field(
+        True, description="when HOG finds no face in any view, try dlib's CNN detector (~1.7 s a view)"
+    )
+    cnn_threshold: float = Field(0.5, description="minimum confidence of the CNN detector's box")
     geometry_boxes: bool = Field(
         True, description="give views without a (or with a disagreeing) detection a box from the 3D landmarks"
     )
@@ -153,7 +159,7 @@ class Output(StageOutput):
     view_names: tuple[str, ...]  # V view names (from render)
     score: Float64[np.ndarray, " v"]  # dlib detector score of the kept box, NaN = no detection
     detected: Bool[np.ndarray, " v"]  # the view has 68 points (from either box)
-    box_source: Int8[np.ndarray, " v"]  # 0 none, 1 dlib's detector, 2 projected 3D landmarks
+    box_source: Int8[np.ndarray, " v"]  # 0 none, 1 dlib's HOG detector, 2 projected 3D landmarks, 3 CNN
     box: Int64[np.ndarray, "v 4"]  # face box (left, top, right, bottom) px, 0 = none
     pts2d: Float64[np.ndarray, "v 68 2"]  # iBUG points (u, v) px, pixel centres at integers; NaN = none
     K: Float64[np.ndarray, "v 3 3"]  # the views' intrinsics (from render)
@@ -223,6 +229,7 @@ class Output(StageOutput):
             unit_choice=self.unit_choice.as_dict(),
             n_detected=int(self.detected.sum()),
             n_detector_boxes=int((self.box_source == DETECTOR).sum()),
+            n_cnn_boxes=int((self.box_source == CNN).sum()),
             n_geometry_boxes=int((self.box_source == GEOMETRY).sum()),
             n_valid=int(self.valid.sum()),
             n_valid_contour=int(self.valid[CONTOUR].sum()),
@@ -278,6 +285,23 @@ def detect_views(images: np.ndarray, masks: np.ndarray, cfg: Config):
         b = (det.box[0] + x0, det.box[1] + y0, det.box[2] + x0, det.box[3] + y0)
         score[v], box[v] = det.score, b
         pts[v] = face2d.landmarks68(images[v], b, cfg.subpixel)
+    return score, box, pts
+
+
+def detect_views_cnn(images: np.ndarray, masks: np.ndarray, cfg: Config):
+    """:func:`detect_views` with dlib's CNN detector (the fallback)."""
+    n = len(images)
+    score = np.full(n, np.nan)
+    box = np.zeros((n, 4), dtype=np.int64)
+    pts = np.full((n, N_LMK, 2), np.nan)
+    for v in range(n):
+        if not masks[v].any():
+            continue
+        det = face2d.detect_cnn(images[v], cfg.cnn_threshold)
+        if det is None:
+            continue
+        score[v], box[v] = det.score, det.box
+        pts[v] = face2d.landmarks68(images[v], det.box, cfg.subpixel)
     return score, box, pts
 
 
@@ -362,7 +386,7 @@ QA_LEGEND = (
     (ORANGE, "predictor's contour points"),
     (CYAN, "fused 3D landmark, re-projected"),
     (MAGENTA, "fused contour point (valid)"),
-    (GREEN, "frame: view used (detector box)"),
+    (GREEN, "frame: view used (detector's box)"),
     (BLUE, "frame: view used (box from geometry)"),
     (ORANGE, "frame: points but unused"),
     (RED, "frame: no face"),
@@ -445,11 +469,21 @@ def run(
     images = rend.rgb_lit if use_lit else rend.rgb_unlit
     score, box, pts2d = detect_views(images, rend.mask, cfg)
     has_det = np.isfinite(score)
+    source = np.where(has_det, DETECTOR, 0).astype(np.int8)
+    if not has_det.any() and cfg.cnn_fallback:
+        score, box, pts2d = detect_views_cnn(images, rend.mask, cfg)
+        has_det = np.isfinite(score)
+        source = np.where(has_det, CNN, 0).astype(np.int8)
+        if has_det.any():
+            LOG.info(
+                "landmarks %s: HOG found no face; the CNN detector found %d", scan.scan_id, has_det.sum()
+            )
     if not has_det.any():
         where = f" ({scan.source})" if scan.source else ""
         raise StageError(
             "E611",
             f"scan {scan.scan_id!r}{where}: no face found in any of the {len(rend.view_names)} views tried"
+            f"{' (HOG and CNN detectors)' if cfg.cnn_fallback else ''}"
             f" ({', '.join(rend.view_names)}; up={rend.up}, forward={rend.forward} from "
             f"{rend.axes_source}, unit={scan.unit})",
             "check the scan's up/forward axes and unit in the manifest (or let render probe them), "
@@ -459,7 +493,7 @@ def run(
     choice = find_unit(scan, caster, rend, pts2d, has_det, cfg)
     to_units = 1.0 / choice.m_per_unit
     depth = rend.depth.astype(np.float64)  # scan units
-    box_source = np.where(has_det, DETECTOR, 0).astype(np.int8)
+    box_source = source
     # First pass without the contour: the inner points give the boxes from geometry and
     # the region of the head where the outlines are looked for.
     _, fused, _ = _lift_and_fuse(caster, rend, pts2d, has_det, box_source, cfg, to_units, depth, None)
@@ -553,14 +587,14 @@ def _sheet(images, rend, box_source, box, pts2d, fused, score, residual) -> np.n
     def label(v: int, name: str) -> str:
         if not box_source[v]:
             return f"{name} no face"
-        src = f"s={score[v]:.2f}" if box_source[v] == DETECTOR else "geom box"
+        src = {DETECTOR: f"s={score[v]:.2f}", CNN: f"cnn={score[v]:.2f}"}.get(int(box_source[v]), "geom box")
         r = residual[v][np.isfinite(residual[v])]
         res = f" r={np.median(r):.1f}px" if len(r) else ""
         return f"{name} {src} used {int(fused.used[:, v].sum())}{res}"
 
     def frame(v: int):
         if fused.used[:, v].any():
-            return GREEN if box_source[v] == DETECTOR else BLUE
+            return BLUE if box_source[v] == GEOMETRY else GREEN
         return ORANGE if box_source[v] else RED
 
     n = len(rend.view_names)

@@ -34,3 +34,10 @@ def landmark_errors(lmk3d: np.ndarray, truth: np.ndarray) -> tuple[float, float,
         float(np.median(err[:17])),
         float(np.linalg.norm(truth[36] - truth[45])),
     )
+
+
+def contour_errors(out, truth: np.ndarray) -> tuple[int, float]:
+    """(valid contour points of 17, median error of the valid ones; NaN when none)."""
+    jv = out.valid[:17]
+    err = np.linalg.norm(out.lmk3d[:17] - truth[:17], axis=1)[jv]
+    return int(jv.sum()), float(np.median(err)) if len(err) else float("nan")

@@ -67,10 +67,10 @@ def test_demo_scans_landmarks(demo_data):
         )
         truth = load_npz(demo_data / "ground_truth" / f"{row.scan_id}.npz")["landmarks3d"]
         _, out = _run(scan)
-        inner, jaw, iod = landmark_errors(out.lmk3d, truth)
+        inner, _, iod = landmark_errors(out.lmk3d, truth)
         print(
             f"demo {row.scan_id}: inner median {100 * inner / iod:.2f} % IOD, "
-            f"jaw {100 * jaw / iod:.2f} % IOD, valid {int(out.valid.sum())}/68, "
+            f"valid {int(out.valid.sum())}/68, "
             f"detected {int(out.detected.sum())}/{len(out.detected)}"
         )
         ratios.append(inner / iod)
@@ -164,3 +164,39 @@ def test_render_of_another_scan_is_refused(head, head_render):
     with pytest.raises(StageError) as exc:
         landmarks.run(landmarks.Config(), {"render": head_render}, other, rng=rng0())
     assert exc.value.code == "E613"
+
+
+def _demo_scan(demo_data, sid):
+    from headprep.scan.manifest import read_manifest
+
+    manifest = read_manifest(demo_data / "manifest.csv")
+    row = next(r for r in manifest.sorted_rows() if r.scan_id == sid)
+    return read_scan(
+        manifest.resolve(row),
+        scan_id=sid,
+        unit=row.unit,
+        texture_path=manifest.resolve(row, "texture"),
+        up=row.up or None,
+        forward=row.forward or None,
+        allowed_root=manifest.root,
+    )
+
+
+@pytest.mark.slow  # the CNN detector: ~1.7 s a view
+def test_cnn_fallback_where_hog_finds_nothing(demo_data):
+    """With HOG made blind (a score threshold no face reaches), the CNN detector finds the
+    faces and the landmarks stay within the demo bar; without the fallback it is E611."""
+    from headprep.artifacts import load_npz
+
+    scan = _demo_scan(demo_data, "demo000")
+    truth = load_npz(demo_data / "ground_truth" / "demo000.npz")["landmarks3d"]
+    r = render.run(render.Config(), {}, scan, rng=rng0())
+    blind = landmarks.Config(score_threshold=50.0)
+    out = landmarks.run(blind, {"render": r}, scan, rng=rng0())
+    inner, _, iod = landmark_errors(out.lmk3d, truth)
+    print(f"CNN fallback: boxes {out.box_source.tolist()}, inner median {100 * inner / iod:.2f} % IOD")
+    assert (out.box_source == landmarks.CNN).sum() >= 5 and (out.box_source > 0).all()
+    assert inner <= MAX_SCAN_INNER_IOD * iod
+    with pytest.raises(StageError) as e:
+        landmarks.run(blind.model_copy(update={"cnn_fallback": False}), {"render": r}, scan, rng=rng0())
+    assert e.value.code == "E611"

@@ -5,7 +5,7 @@ import copy
 
 import numpy as np
 import pytest
-from render_testlib import landmark_errors, rng0
+from render_testlib import contour_errors, landmark_errors, rng0
 
 from headprep.imaging import backends as rb
 from headprep.scan.load import read_scan
@@ -14,7 +14,7 @@ from headprep.stages import landmarks, render
 pytestmark = pytest.mark.network
 
 JAMES_UP, JAMES_FORWARD = "+y", "+z"  # found by inspection: chin at -y, nose tip at max z
-MAX_INNER_MM = 3.5
+MAX_INNER_MM = 2.5  # textured; measured 2.09 mm (2.87 before the weighted fusion, issue 14)
 
 
 @pytest.fixture(scope="module")
@@ -29,10 +29,12 @@ def _run(scan, **render_kw):
 
 def test_james_textured(james, james_truth):
     _, out = _run(james)
-    inner, jaw, iod = landmark_errors(out.lmk3d, james_truth)
+    inner, _, iod = landmark_errors(out.lmk3d, james_truth)
+    n_jaw, jaw = contour_errors(out, james_truth)
     print(
         f"james textured: inner median {inner:.2f} mm ({100 * inner / iod:.1f} % IOD), "
-        f"jaw median {jaw:.1f} mm, valid {int(out.valid.sum())}/68, scores {np.round(out.score, 2).tolist()}"
+        f"contour valid {n_jaw}/17, median {jaw:.1f} mm ({100 * jaw / iod:.1f} % IOD), "
+        f"scores {np.round(out.score, 2).tolist()}, boxes {out.box_source.tolist()}"
     )
     assert out.image_kind == "unlit" and out.detected.sum() >= 5
     assert inner <= MAX_INNER_MM
@@ -42,13 +44,14 @@ def test_james_untextured_lit_only(james, james_truth):
     scan = copy.deepcopy(james)
     scan.texture, scan.uv = None, None
     r, out = _run(scan)
-    inner, jaw, _ = landmark_errors(out.lmk3d, james_truth)
+    inner, _, _ = landmark_errors(out.lmk3d, james_truth)
+    n_jaw, jaw = contour_errors(out, james_truth)
     print(
-        f"james untextured (lit only): inner median {inner:.2f} mm, jaw {jaw:.1f} mm, "
-        f"scores {np.round(out.score, 2).tolist()}"
+        f"james untextured (lit only): inner median {inner:.2f} mm, contour valid {n_jaw}/17, "
+        f"median {jaw:.1f} mm, scores {np.round(out.score, 2).tolist()}, boxes {out.box_source.tolist()}"
     )
     assert r.color_source == "none" and out.image_kind == "lit"
-    assert inner <= 1.5 * MAX_INNER_MM
+    assert inner <= 1.5 * MAX_INNER_MM  # measured 2.90 mm
 
 
 def test_james_orientation_probe(james):
