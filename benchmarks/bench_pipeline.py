@@ -18,14 +18,23 @@ skin-targets), the primitive floor of the same work, and the 1 -> 2 worker scali
    of a worker (imports, FLAME stand-in build, dlib model load, GL context).
    ``overhead = pipeline s/scan (1 worker) / floor s/scan - 1``.
 3. **Scaling**: speed-up of 2 workers over 1 per data size.
+4. **Scan size** (``--faces N [N ...]``, ``--face-scans K``): K demo scans midpoint-subdivided
+   (texture UVs interpolated) to about N faces each, one ``headprep run`` per size with one
+   worker: stage seconds per scan (the run summary's per-scan seconds, the first scan left
+   out: it pays the worker's warm-up), the
+   ratio of the largest to the smallest size, cache MB per scan per stage, and the wall time
+   projected for ``--project-scans`` scans (2,310: FaceVerse) of ``--project-faces`` faces
+   (300k) on ``--project-cores`` cores (16): seconds per scan interpolated linearly in the
+   face count between the measured sizes, times scans / cores / the parallel efficiency
+   measured 1 -> 2 workers in part 1 (0.9 when part 1 did not run).
 
 Every child runs with OMP / MKL / OpenBLAS at 1 thread (the pool workers pin themselves too).
 Demo data are built once per invocation for the largest size (not timed); smaller sizes
 use the first N scans of it.
 
 Run: ``.venv/bin/python benchmarks/bench_pipeline.py --scans 8 32 --workers 1 2
-[--floor-scans 3] [--work DIR] [--json OUT.json]``; tables from saved results (several runs
-merged): ``.venv/bin/python benchmarks/bench_pipeline.py --report A.json B.json``.
+[--floor-scans 3] [--faces 100000 1000000] [--work DIR] [--json OUT.json]``; tables from
+saved results (several runs merged): ``.venv/bin/python benchmarks/bench_pipeline.py --report A.json B.json``.
 """
 
 from __future__ import annotations
@@ -96,15 +105,124 @@ def subset_manifest(root: Path, n: int) -> Path:
     return path
 
 
+def ensure_dense(work: Path, demo: Path, n_faces: int, k: int, seed: int) -> Path:
+    """``k`` demo scans subdivided to about ``n_faces`` faces, textured, with a manifest."""
+    import numpy as np
+    import trimesh
+
+    root = work / f"dense-{n_faces}-k{k}"
+    if (root / "manifest.csv").is_file():
+        return root
+    lines = (demo / "manifest.csv").read_text().splitlines()
+    header, rows = lines[0], sorted(lines[1:])[:k]
+    cols = header.split(",")
+    rng = np.random.default_rng(seed)
+    out_rows = []
+    for line in rows:
+        row = dict(zip(cols, line.split(",")))
+        mesh = trimesh.load(demo / row["mesh"], process=False, force="mesh")
+        v, f = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+        uv = np.asarray(mesh.visual.uv)
+        while 4 * len(f) <= n_faces:
+            v, f, attr = trimesh.remesh.subdivide(v, f, vertex_attributes={"uv": uv})
+            uv = attr["uv"]
+        while len(f) < 0.98 * n_faces:
+            m = int(min(len(f), max(1, (n_faces - len(f)) / 3)))
+            idx = rng.choice(len(f), size=m, replace=False)
+            v, f, attr = trimesh.remesh.subdivide(v, f, face_index=idx, vertex_attributes={"uv": uv})
+            uv = attr["uv"]
+        sid = row["scan_id"]
+        folder = root / "scans" / sid
+        folder.mkdir(parents=True, exist_ok=True)
+        image = mesh.visual.material.image
+        dense = trimesh.Trimesh(v, f, visual=trimesh.visual.TextureVisuals(uv=uv, image=image), process=False)
+        dense.export(folder / f"{sid}.obj")
+        row.update(mesh=f"scans/{sid}/{sid}.obj", texture="", sha256="")
+        out_rows.append(",".join(row[c] for c in cols))
+        print(f"dense scan {sid}: {len(f)} faces", flush=True)
+    (root / "manifest.csv").write_text("\n".join([header, *out_rows]) + "\n")
+    return root
+
+
+def size_figures(runs: list[dict], dense: list[dict], scans: int, faces: int, cores: int) -> dict:
+    """Per face count: stage s/scan, cache MB/scan; the projection (module docstring, part 4)."""
+    eff, src = 0.9, "assumed"
+    by = {(r["scans"], r["workers"]): r for r in runs}
+    pairs = [(n, by[(n, 1)], by[(n, 2)]) for n, w in by if w == 1 and (n, 2) in by]
+    if pairs:
+        n, one, two = max(pairs, key=lambda t: t[0])
+        eff, src = one["wall_s"] / two["wall_s"] / 2.0, f"measured 1 -> 2 workers at {n} scans"
+    rows = []
+    for r in sorted(dense, key=lambda r: r["faces"]):
+        # Per-scan stage seconds, the first scan left out (it pays the worker's warm-up:
+        # dlib models, GL context, FLAME stand-in) when there are more.
+        ids = sorted({sid for per in r["scan_s"].values() for sid in per})
+        keep = ids[1:] if len(ids) > 1 else ids
+        stage_s = {
+            st: sum(per.get(i, 0.0) for i in keep) / max(len(keep), 1) for st, per in r["scan_s"].items()
+        }
+        mb = {st: sum(kinds.values()) / 1e6 / r["scans"] for st, kinds in r["cache_bytes"].items()}
+        rows.append(
+            {"faces": r["faces"], "s_per_scan": sum(stage_s.values()), "stage_s": stage_s, "cache_mb": mb}
+        )
+    out = {"rows": rows, "efficiency": eff, "efficiency_source": src}
+    if len(rows) >= 2:
+        xs = [r["faces"] for r in rows]
+        ys = [r["s_per_scan"] for r in rows]
+        import numpy as np
+
+        t = (
+            float(np.interp(faces, xs, ys))
+            if xs[0] <= faces <= xs[-1]
+            else float(np.polyval(np.polyfit(xs, ys, 1), faces))
+        )
+        out.update(
+            ratio=ys[-1] / ys[0],
+            projected_s_per_scan=t,
+            projected_wall_h=scans * t / (cores * eff) / 3600.0,
+            project=(scans, faces, cores),
+        )
+    return out
+
+
+def table_sizes(fig: dict) -> None:
+    rows = fig["rows"]
+    if not rows:
+        return
+    stages = list(rows[0]["stage_s"])
+    print("\n### scan size (one worker; stage seconds per scan, cache MB per scan)\n")
+    print("| faces | " + " | ".join(f"{s} s" for s in stages) + " | total s/scan | cache MB/scan |")
+    print("|" + "---|" * (len(stages) + 3))
+    for r in rows:
+        cells = " | ".join(f"{r['stage_s'].get(s, 0):.2f}" for s in stages)
+        print(f"| {r['faces']:,} | {cells} | **{r['s_per_scan']:.2f}** | {sum(r['cache_mb'].values()):.1f} |")
+    print(
+        "\ncache MB per scan per stage: "
+        + "; ".join(
+            f"{r['faces']:,} faces: " + ", ".join(f"{k} {v:.2f}" for k, v in r["cache_mb"].items())
+            for r in rows
+        )
+    )
+    if "ratio" in fig:
+        n, faces, cores = fig["project"]
+        print(
+            f"\n{rows[-1]['faces']:,} / {rows[0]['faces']:,} faces: **{fig['ratio']:.2f}x** per scan. "
+            f"Projected: {n:,} scans of {faces:,} faces on {cores} cores: "
+            f"{fig['projected_s_per_scan']:.2f} s/scan "
+            f"-> **{fig['projected_wall_h']:.2f} h** wall (parallel efficiency {fig['efficiency']:.2f}, "
+            f"{fig['efficiency_source']})"
+        )
+
+
 # --------------------------------------------------------------------------- part 1
 
 
-def run_cli(manifest: Path, cache: Path, n: int, workers: int, log: Path) -> dict:
+def run_cli(manifest: Path, cache: Path, n: int, workers: int, log: Path, config: Path = CONFIG) -> dict:
     """One ``headprep run`` on a fresh cache, watched from outside."""
     if cache.exists():
         shutil.rmtree(cache)
     cmd = [
-        str(CLI), "run", "--manifest", str(manifest), "--cache", str(cache), "--config", str(CONFIG),
+        str(CLI), "run", "--manifest", str(manifest), "--cache", str(cache), "--config", str(config),
         "--until", "skin-targets", "--workers", str(workers),
     ]  # fmt: skip
     load0, up0 = os.getloadavg(), uptime()
@@ -121,6 +239,7 @@ def run_cli(manifest: Path, cache: Path, n: int, workers: int, log: Path) -> dic
     runs = sorted((cache / "runs").glob("*.json"))
     summary = json.loads(runs[-1].read_text()) if runs else {"stages": []}
     stage_wall = {s["stage"]: s["wall_s"] for s in summary["stages"]}
+    scan_s = {s["stage"]: s.get("scan_s", {}) for s in summary["stages"]}
     return {
         "scans": n,
         "workers": workers,
@@ -131,6 +250,7 @@ def run_cli(manifest: Path, cache: Path, n: int, workers: int, log: Path) -> dic
         "ru_maxrss_kb": ru.ru_maxrss,
         "procs": sorted(procs.values(), key=lambda d: (d["role"], -d["hwm_kb"])),
         "stage_wall_s": stage_wall,
+        "scan_s": scan_s,
         "computed": {s["stage"]: s["computed"] for s in summary["stages"]},
         "failed": sum(len(s["failed"]) + len(s["blocked"]) for s in summary["stages"]),
         "load_before": load0,
@@ -408,6 +528,10 @@ def report(results: list[dict]) -> None:
         table_floor(floors[-1], runs)
     if runs:
         table_scaling(runs)
+    dense = [r for res in results for r in res.get("dense", [])]
+    if dense:
+        project = next((res["project"] for res in results if res.get("project")), [2310, 300_000, 16])
+        table_sizes(size_figures(runs, dense, *project))
 
 
 def machine() -> str:
@@ -421,7 +545,7 @@ def main() -> None:
         floor_worker(sys.argv[2:])
         return
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--scans", type=int, nargs="+", default=[8, 32])
+    ap.add_argument("--scans", type=int, nargs="*", default=[8, 32], help="part 1 sizes (none: skip it)")
     ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--floor-scans", type=int, default=3, help="K scans for part 2 (0: skip it)")
     ap.add_argument("--seed", type=int, default=0, help="demo data seed")
@@ -429,15 +553,27 @@ def main() -> None:
     ap.add_argument("--json", type=Path, default=None, help="also write the results here")
     ap.add_argument("--keep-cache", action="store_true", help="keep each run's cache")
     ap.add_argument("--report", type=Path, nargs="+", default=None, help="print tables of saved results")
+    ap.add_argument("--faces", type=int, nargs="*", default=[], help="part 4: scan sizes (faces)")
+    ap.add_argument("--face-scans", type=int, default=3, help="part 4: scans per size (the first warms up)")
+    ap.add_argument("--project-scans", type=int, default=2310)
+    ap.add_argument("--project-faces", type=int, default=300_000)
+    ap.add_argument("--project-cores", type=int, default=16)
     args = ap.parse_args()
     if args.report:
         report([json.loads(p.read_text()) for p in args.report])
         return
     work = args.work or Path(tempfile.mkdtemp(prefix="bench_pipeline_"))
     work.mkdir(parents=True, exist_ok=True)
-    res = {"started": time.strftime("%Y-%m-%d %H:%M:%S"), "machine": machine(), "runs": [], "floor": None}
+    res = {
+        "started": time.strftime("%Y-%m-%d %H:%M:%S"),
+        "machine": machine(),
+        "runs": [],
+        "floor": None,
+        "dense": [],
+        "project": [args.project_scans, args.project_faces, args.project_cores],
+    }
     print(f"work folder {work}; {res['machine']}", flush=True)
-    demo = ensure_demo(work, max(args.scans + [args.floor_scans + 1]), args.seed)
+    demo = ensure_demo(work, max(args.scans + [args.floor_scans + 1, args.face_scans]), args.seed)
 
     def save():
         if args.json:
@@ -463,6 +599,19 @@ def main() -> None:
             save()  # before the (slow, ~12 GB at 128 scans) cache removal
             if not args.keep_cache:
                 shutil.rmtree(cache, ignore_errors=True)
+    for nf in args.faces:
+        root = ensure_dense(work, demo, nf, args.face_scans, args.seed)
+        cache = work / f"cache-dense-{nf}"
+        r = run_cli(root / "manifest.csv", cache, args.face_scans, 1, work / f"log-dense-{nf}.txt")
+        r["faces"] = nf
+        res["dense"].append(r)
+        print(
+            f"{nf} faces x {args.face_scans}: {r['wall_s']:.1f} s, rc {r['rc']}; {r['uptime_after']}",
+            flush=True,
+        )
+        save()
+        if not args.keep_cache:
+            shutil.rmtree(cache, ignore_errors=True)
     report([res])
 
 

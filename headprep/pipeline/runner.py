@@ -59,6 +59,7 @@ class StageSummary:
     flagged: dict[str, list[str]] = field(default_factory=dict)  # scan id -> reasons (see output_flags)
     flame: dict | None = None  # {"source", "name"} of the FLAME model, for stages that use FLAME
     qa: dict[str, str] = field(default_factory=dict)  # scan id -> the output's summary line (clean)
+    scan_s: dict[str, float] = field(default_factory=dict)  # scan id -> seconds of this stage (computed)
 
     @property
     def ok(self) -> bool:
@@ -528,6 +529,8 @@ def run_pipeline(
             if res.qa:
                 summ.qa[res.scan_id] = res.qa
             summ.wall_s += res.seconds
+            if res.status == "computed":
+                summ.scan_s[res.scan_id] = round(res.seconds, 4)
             if on_result:
                 on_result(res)
         for s in stages[len(got) :]:
