@@ -513,9 +513,8 @@ def run(
     if len(inner):
         centre = inner.mean(axis=0)
         reach = 2.0 * np.linalg.norm(inner - centre, axis=1).max()
-        region = np.flatnonzero(
-            np.linalg.norm(scan.vertices[scan.faces].mean(axis=1) - centre, axis=1) <= reach
-        )
+        near = np.linalg.norm(scan.vertices - centre, axis=1) <= reach  # the head around the face
+        region = np.flatnonzero(near[scan.faces].any(axis=1))
         bnd = contour.boundary(scan.faces[region])
         contour_opts = lift.ContourOptions(
             CONTOUR,
