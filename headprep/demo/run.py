@@ -55,9 +55,14 @@ def run_demo(
         flame_note(cfg.flame)  # the demo uses the stand-in on purpose; it still says so
     console.rule("demo data")
     build_demo(out, n_scans=n_scans, seed=seed, overwrite=overwrite)
-    _hold_out_last(out / "manifest.csv")
+    held_out = _hold_out_last(out / "manifest.csv")
     console.print(
-        f"wrote {n_scans} scans, manifest and ground truth to {out} (the last scan is split 'test')"
+        f"wrote {n_scans} scans, manifest and ground truth to {out} "
+        + (
+            "(the last scan is split 'test')"
+            if held_out
+            else "(fewer than 3 scans: none is held out, so the model demo skips fit-scan and evaluate)"
+        )
     )
     if build_only:
         return 0
@@ -77,17 +82,20 @@ def run_demo(
     return code
 
 
-def _hold_out_last(manifest_path: Path) -> None:
-    """Mark the last demo scan as the unseen test scan (trained on: the others)."""
+def _hold_out_last(manifest_path: Path) -> bool:
+    """Mark the last demo scan as the unseen test scan (trained on: the others) when there
+    are at least 3; True when one was held out."""
     import dataclasses
 
     from headprep.scan.manifest import write_manifest
 
     m = read_manifest(manifest_path)
     rows = m.sorted_rows()
-    if len(rows) >= 3:
+    held_out = len(rows) >= 3
+    if held_out:
         rows[-1] = dataclasses.replace(rows[-1], split="test")
     write_manifest(rows, manifest_path)
+    return held_out
 
 
 def _cli(console: Console, title: str, *args: str) -> bool:
@@ -157,7 +165,9 @@ def run_model_demo(
         return 1
     run2 = _newest_run(runs, before)
     ckpt = str(run2 / "checkpoints" / "last.pt")
-    train_ids = [r.scan_id for r in read_manifest(out / "manifest.csv").sorted_rows() if r.split == "train"]
+    rows = read_manifest(out / "manifest.csv").sorted_rows()
+    train_ids = [r.scan_id for r in rows if r.split == "train"]
+    has_test = any(r.split == "test" for r in rows)
     m = str(out / "manifest.csv")
     cache = str(out / "cache")
     res = ["--resolution", str(resolution)]
@@ -165,7 +175,7 @@ def run_model_demo(
     steps = [
         ("generate", "generate", "--checkpoint", ckpt, "--out", str(run2 / "generated"), "--n", "2", *res),
         ("interpolate", "generate", "--checkpoint", ckpt, "--out", str(run2 / "interpolated"),
-         "--interpolate", train_ids[0], train_ids[1], "--steps", "3", *res),
+         "--interpolate", train_ids[0], train_ids[-1], "--steps", "3", *res),
         ("animate", "animate", "--checkpoint", ckpt, "--scan", train_ids[0], "--jaw", "0.25",
          "--out", str(run2 / "animated"), *res),
         ("fit-scan (held-out scan)", "fit-scan", "--checkpoint", ckpt, "--manifest", m, "--cache", cache,
@@ -177,7 +187,16 @@ def run_model_demo(
          "--out", str(out / "report.html")),
     ]
     # fmt: on
+    skip = set()
+    if len(train_ids) < 2:
+        skip.add("interpolate")
+    if not has_test:
+        skip |= {"fit-scan (held-out scan)", "evaluate"}
+    if skip:
+        console.print(f"skipped (too few demo scans): {', '.join(sorted(skip))}", style="yellow")
     for title, *args in steps:
+        if title in skip:
+            continue
         if not _cli(console, title, *args):
             return 1
     console.rule("demo done")
@@ -195,19 +214,29 @@ def measure(cfg, manifest, cache_root: Path, rows, truth_dir: Path, stages: list
         loaded = load_outputs({s: e for s, e in entries.items() if e is not None})
         res = {}
         if "landmarks" in loaded:
-            res.update(landmark_errors(loaded["landmarks"].lmk3d, gt["landmarks3d"]))
+            lm = loaded["landmarks"]
+            res.update(landmark_errors(lm.lmk3d, gt["landmarks3d"], lm.valid))
         if "fit-flame" in loaded:
             res.update(fit_errors(loaded["fit-flame"], gt, cfg))
         out[row.scan_id] = res
     return out
 
 
-def landmark_errors(pred: np.ndarray, true: np.ndarray) -> dict:
+def landmark_errors(pred: np.ndarray, true: np.ndarray, valid: np.ndarray | None = None) -> dict:
+    """Medians over the landmarks marked ``valid`` (an invalid one is stored as 0: counting
+    it would be an error of the whole head's size); NaN where none is valid."""
     iod = float(np.linalg.norm(true[36] - true[45]))
     err = np.linalg.norm(pred - true, axis=1) / iod * 100
+    if valid is not None:
+        err = np.where(np.asarray(valid, dtype=bool), err, np.nan)
+
+    def med(x: np.ndarray) -> float:
+        return float(np.nanmedian(x)) if np.isfinite(x).any() else float("nan")
+
     return {
-        "lmk_inner51_median_pct_iod": float(np.nanmedian(err[17:])),
-        "lmk_jaw_median_pct_iod": float(np.nanmedian(err[:17])),
+        "lmk_inner51_median_pct_iod": med(err[17:]),
+        "lmk_jaw_median_pct_iod": med(err[:17]),
+        "lmk_jaw_valid": int(np.isfinite(err[:17]).sum()),
     }
 
 

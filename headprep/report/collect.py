@@ -177,8 +177,8 @@ def add_truth_errors(cfg, info: ScanInfo, truth_dir: Path) -> None:
         gt = load_npz(path)
         lm = info.entries.get("landmarks")
         if info.status.get("landmarks") == "ok" and lm is not None:
-            lmk3d = load_npz(lm.path / "artifact.npz")["lmk3d"]
-            info.truth.update(landmark_errors(lmk3d, gt["landmarks3d"]))
+            arrays = load_npz(lm.path / "artifact.npz")
+            info.truth.update(landmark_errors(arrays["lmk3d"], gt["landmarks3d"], arrays["valid"]))
         fit = info.entries.get("fit-flame")
         if info.status.get("fit-flame") == "ok" and fit is not None:
             arrays = load_npz(fit.path / "artifact.npz")

@@ -31,7 +31,12 @@ TRUTH_COLUMNS = (
     ("fit_face_median_mm", "face med", "mm", "fitted FLAME face vertices vs the true ones: median"),
     ("fit_face_p95_mm", "face p95", "mm", "fitted FLAME face vertices vs the true ones: 95th percentile"),
     ("lmk_inner51_median_pct_iod", "lmk inner", "% IOD", "inner 51 landmarks vs the true ones: median"),
-    ("lmk_jaw_median_pct_iod", "lmk jaw", "% IOD", "17 jaw landmarks vs the true ones: median"),
+    (
+        "lmk_jaw_median_pct_iod",
+        "lmk jaw",
+        "% IOD",
+        "the valid ones of the 17 jaw landmarks vs the true ones: median",
+    ),
 )
 FIT_HEADS = {  # FIT_BOUNDS key -> (header, unit, tooltip)
     "lmk_rms_mm": ("lmk RMS", "mm", "fit-flame: RMS of the landmark residuals, mm"),
