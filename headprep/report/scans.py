@@ -188,29 +188,36 @@ def _nums(pairs: list[tuple[str, str]]) -> str:
 
 
 def _landmarks_figure(s: ScanInfo, images: Images) -> str:
-    from headprep.stages.landmarks import ORANGE
+    from headprep.stages.landmarks import BLUE, MAGENTA, ORANGE
 
     lm = s.outputs["landmarks"]
     views = lm.get("view_names", [])
     iod = lm.get("inter_ocular")
+    n_geo = lm.get("n_geometry_boxes")
     nums = [
         ("valid", f"{lm.get('n_valid')}/{N_LMK}"),
-        ("face found in", f"{lm.get('n_detected')}/{len(views)} views"),
+        ("contour valid", f"{lm.get('n_valid_contour', '-')}/17"),
+        ("68 points in", f"{lm.get('n_detected')}/{len(views)} views"),
+        ("boxes from geometry", f"{n_geo if n_geo is not None else '-'}"),
         ("images", esc(lm.get("image_kind"))),
         ("inter-ocular", f"{num(iod, 1)} {esc(s.unit)}"),
     ]
     legend = _legend(
         [
-            ("dot", _rgb(YELLOW), "detector point (dlib, 2D, this view)"),
+            ("dot", _rgb(YELLOW), "predictor point (dlib, 2D, this view)"),
+            ("dot", _rgb(ORANGE), "predictor contour point"),
             ("dot", _rgb(CYAN), "fused 3D landmark, re-projected into this view"),
-            ("frame", _rgb(GREEN), "view used by the fusion"),
-            ("frame", _rgb(ORANGE), "face found, no point used"),
+            ("dot", _rgb(MAGENTA), "fused contour point (valid)"),
+            ("frame", _rgb(GREEN), "view used (the detector's box)"),
+            ("frame", _rgb(BLUE), "view used (box from the 3D landmarks)"),
+            ("frame", _rgb(ORANGE), "points found, none used"),
             ("frame", _rgb(RED), "no face found"),
         ]
     )
     caption = (
         f"{s.scan_id} · landmark sheet: one tile per rendered view ({', '.join(views)}); under each "
-        "tile its view, s = detector score, used = landmarks it gave the fused point"
+        "tile its view, s = detector score (geom box: the box came from the 3D landmarks), used = "
+        "landmarks it gave the fused point, r = median 2D residual of the fused points in this view"
     )
     path = s.entries["landmarks"].path / "qa_landmarks.png"
     return images.tag(path, caption, f"{s.scan_id}_qa_landmarks.png", extra_html=_nums(nums) + legend)

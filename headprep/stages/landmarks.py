@@ -269,8 +269,9 @@ def _mask_box(mask: np.ndarray, pad: int) -> tuple[int, int, int, int]:
     )
 
 
-def detect_views(images: np.ndarray, masks: np.ndarray, cfg: Config):
-    """dlib on every view: scores (V,), boxes (V, 4), points (V, 68, 2) (NaN = no face)."""
+def detect_views(images: np.ndarray, masks: np.ndarray, cfg: Config, cnn: bool = False):
+    """dlib on every view: scores (V,), boxes (V, 4), points (V, 68, 2) (NaN = no face).
+    ``cnn``: dlib's CNN detector (the fallback) instead of HOG."""
     n = len(images)
     score = np.full(n, np.nan)
     box = np.zeros((n, 4), dtype=np.int64)
@@ -278,30 +279,19 @@ def detect_views(images: np.ndarray, masks: np.ndarray, cfg: Config):
     for v in range(n):
         if not masks[v].any():
             continue
-        x0, y0, x1, y1 = _mask_box(masks[v], pad=16)
-        det = face2d.detect(images[v, y0:y1, x0:x1], cfg.upsample, cfg.score_threshold)
-        if det is None or det.score < cfg.score_threshold:
+        if cnn:
+            det = face2d.detect_cnn(images[v], cfg.cnn_threshold)
+            x0 = y0 = 0
+        else:
+            x0, y0, x1, y1 = _mask_box(masks[v], pad=16)
+            det = face2d.detect(images[v, y0:y1, x0:x1], cfg.upsample, cfg.score_threshold)
+            if det is not None and det.score < cfg.score_threshold:
+                det = None
+        if det is None:
             continue
         b = (det.box[0] + x0, det.box[1] + y0, det.box[2] + x0, det.box[3] + y0)
         score[v], box[v] = det.score, b
         pts[v] = face2d.landmarks68(images[v], b, cfg.subpixel)
-    return score, box, pts
-
-
-def detect_views_cnn(images: np.ndarray, masks: np.ndarray, cfg: Config):
-    """:func:`detect_views` with dlib's CNN detector (the fallback)."""
-    n = len(images)
-    score = np.full(n, np.nan)
-    box = np.zeros((n, 4), dtype=np.int64)
-    pts = np.full((n, N_LMK, 2), np.nan)
-    for v in range(n):
-        if not masks[v].any():
-            continue
-        det = face2d.detect_cnn(images[v], cfg.cnn_threshold)
-        if det is None:
-            continue
-        score[v], box[v] = det.score, det.box
-        pts[v] = face2d.landmarks68(images[v], det.box, cfg.subpixel)
     return score, box, pts
 
 
@@ -471,7 +461,7 @@ def run(
     has_det = np.isfinite(score)
     source = np.where(has_det, DETECTOR, 0).astype(np.int8)
     if not has_det.any() and cfg.cnn_fallback:
-        score, box, pts2d = detect_views_cnn(images, rend.mask, cfg)
+        score, box, pts2d = detect_views(images, rend.mask, cfg, cnn=True)
         has_det = np.isfinite(score)
         source = np.where(has_det, CNN, 0).astype(np.int8)
         if has_det.any():

@@ -151,7 +151,7 @@ def test_unit_and_its_source_come_from_the_landmarks_output(tmp_path, flame):
 
 def test_qa_pictures_are_labelled(fake_run, tmp_path):
     """Scan id, what the columns are, the landmark sheet's colours, the numbers that matter."""
-    from headprep.stages.landmarks import ORANGE
+    from headprep.stages.landmarks import BLUE, ORANGE
 
     cfg, manifest, cache_root, _ = fake_run
     out = tmp_path / "labels.html"
@@ -160,11 +160,12 @@ def test_qa_pictures_are_labelled(fake_run, tmp_path):
     s0 = text[text.index('id="scan-s0"') :]
     legend = s0[s0.index('<ul class="legend">') : s0.index("</ul>", s0.index('<ul class="legend">'))]
     rgb = lambda c: f"rgb({c[0]},{c[1]},{c[2]})"  # noqa: E731
-    assert f'background:{rgb(YELLOW)}"></span>detector point' in legend
+    assert f'background:{rgb(YELLOW)}"></span>predictor point' in legend
+    assert f'border-color:{rgb(BLUE)}"></span>view used (box from the 3D landmarks)' in legend
     assert f'background:{rgb(CYAN)}"></span>fused 3D landmark' in legend
     assert f"border-color:{rgb(ORANGE)}" in legend
     assert "s0 · landmark sheet: one tile per rendered view (front)" in s0
-    assert "valid <b>68/68</b>" in s0 and "face found in <b>1/1 views</b>" in s0
+    assert "valid <b>68/68</b>" in s0 and "68 points in <b>1/1 views</b>" in s0
     assert "s0 · fit: rows front (from +z) and side" in s0 and "fitted FLAME (blue)" in s0
     assert "landmark RMS <b>2.00 mm</b>" in s0 and "scan-to-model p90 <b>1.10 mm</b>" in s0
     assert "s0 · sample preview: row 1" in s0
