@@ -265,12 +265,16 @@ def print_errors(console: Console, errors: dict[str, dict]) -> None:
     console.rule("errors against the ground truth")
     t = Table("scan", *cols)
     for sid, v in errors.items():
-        t.add_row(sid, *(f"{v[c]:.3f}" if c in v else "-" for c in cols))
+        t.add_row(sid, *(_fmt(v[c]) if c in v else "-" for c in cols))
     console.print(t)
+
+
+def _fmt(x) -> str:
+    return str(x) if isinstance(x, int) else f"{x:.3f}"
 
 
 def _errors_text(errors: dict[str, dict]) -> str:
     lines = []
     for sid, v in errors.items():
-        lines.append(sid + ": " + ", ".join(f"{k}={x:.3f}" for k, x in sorted(v.items())))
+        lines.append(sid + ": " + ", ".join(f"{k}={_fmt(x)}" for k, x in sorted(v.items())))
     return "\n".join(lines) + "\n"
