@@ -38,8 +38,9 @@ class Detection:
     score: float
 
 
-def predictor_path() -> str:
-    """Path of ``shape_predictor_68_face_landmarks.dat`` from ``face-recognition-models``."""
+def model_path(name: str = "shape_predictor_68_face_landmarks.dat") -> str:
+    """Path of one of dlib's models shipped by ``face-recognition-models`` (default: the
+    68-point predictor)."""
     spec = importlib.util.find_spec("face_recognition_models")
     if spec is None or not spec.submodule_search_locations:
         raise StageError(
@@ -47,18 +48,19 @@ def predictor_path() -> str:
             "dlib's 68-point landmark model is not installed",
             "pip install face-recognition-models==0.3.0",
         )
-    return os.path.join(spec.submodule_search_locations[0], "models", "shape_predictor_68_face_landmarks.dat")
+    return os.path.join(spec.submodule_search_locations[0], "models", name)
 
 
-def _model_path(name: str) -> str:
-    return os.path.join(os.path.dirname(predictor_path()), name)
+def predictor_path() -> str:
+    """Path of ``shape_predictor_68_face_landmarks.dat``."""
+    return model_path()
 
 
 @functools.lru_cache(maxsize=1)
 def _cnn():
     import dlib
 
-    return dlib.cnn_face_detection_model_v1(_model_path("mmod_human_face_detector.dat"))
+    return dlib.cnn_face_detection_model_v1(model_path("mmod_human_face_detector.dat"))
 
 
 def detect_cnn(image: np.ndarray, threshold: float = 0.5, upsample: int = 0) -> Detection | None:

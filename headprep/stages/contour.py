@@ -17,9 +17,7 @@ where the view ray is tangent, ``n(x) . (x - c) = 0`` (``n``: smooth vertex norm
 3. The candidate nearest to the 2D point that the camera sees (a ray to it hits nothing
    more than ``vis_tol`` in front of it) is the lift; otherwise the ray's own hit stands.
 
-The mesh's open boundary (:func:`boundary`: the mouth opening of a FLAME-topology head,
-holes) is an outline for every camera too; its points near the 2D point are candidates
-beside the contour generator's. The lift is exact on the mesh
+The lift is exact on the mesh
 (``bary @ vertices[faces[face_id]]``) and view dependent: a silhouette lift of one view
 is not the same surface point as that of another, so the fusion
 (:func:`headprep.stages.lift.fuse_contour`) takes only near-frontal views and asks them
@@ -43,59 +41,6 @@ class Generator:
     points: np.ndarray  # (M, 3) scan frame
     face_id: np.ndarray  # (M,) int64
     bary: np.ndarray  # (M, 3)
-
-
-@dataclass(frozen=True)
-class Boundary:
-    """The mesh's open boundary: edges that belong to one face only (the mouth opening of
-    a FLAME-topology head, holes, the cut at the neck)."""
-
-    edges: np.ndarray  # (B, 2) vertex ids
-    face_id: np.ndarray  # (B,) the edge's face
-
-
-def boundary(faces: np.ndarray) -> Boundary:
-    e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1).astype(
-        np.int64
-    )
-    f = np.tile(np.arange(len(faces), dtype=np.int64), 3)
-    key = e[:, 0] * (int(e.max(initial=0)) + 1) + e[:, 1]  # one int64 per edge: a 1D sort
-    order = np.argsort(key, kind="stable")
-    k = key[order]
-    single = np.ones(len(k), dtype=bool)
-    same = k[1:] == k[:-1]
-    single[1:] &= ~same
-    single[:-1] &= ~same
-    pick = order[single]
-    return Boundary(e[pick], f[pick])
-
-
-def boundary_points(
-    vertices: np.ndarray,
-    faces: np.ndarray,
-    bnd: Boundary,
-    K: np.ndarray,
-    c2w: np.ndarray,
-    p: np.ndarray,
-    radius_px: float,
-) -> Generator:
-    """The closest point (in the image) to the 2D point ``p`` of every boundary edge within
-    ``radius_px``, as surface points of the edges' faces: an open boundary is an outline
-    for every camera, like the contour generator."""
-    if not len(bnd.edges):
-        return Generator(np.zeros((0, 3)), np.zeros(0, dtype=np.int64), np.zeros((0, 3)))
-    a_uv, za = project(K, c2w, vertices[bnd.edges[:, 0]])
-    b_uv, zb = project(K, c2w, vertices[bnd.edges[:, 1]])
-    ab = b_uv - a_uv
-    t = np.clip(
-        np.einsum("nd,nd->n", p - a_uv, ab) / np.maximum(np.einsum("nd,nd->n", ab, ab), 1e-12), 0.0, 1.0
-    )
-    near = (np.linalg.norm(a_uv + t[:, None] * ab - p, axis=1) <= radius_px) & (za > 0) & (zb > 0)
-    e, fid, t = bnd.edges[near], bnd.face_id[near], t[near]
-    tri = faces[fid]
-    bary = (tri == e[:, :1]) * (1.0 - t)[:, None] + (tri == e[:, 1:]) * t[:, None]
-    pts = np.einsum("nk,nkd->nd", bary, vertices[tri])
-    return Generator(pts, fid, bary)
 
 
 def contour_generator(
@@ -140,15 +85,12 @@ def silhouette_lifts(
     radius_px: float,
     step: float,
     vis_tol: float,
-    bnd: Boundary | None = None,
-    region: np.ndarray | None = None,
 ) -> SilhouetteLifts:
     """Silhouette lifts of the 2D points ``uv`` (L, 2) of one view (module docstring).
 
     ``ray_t`` / ``ray_hit`` (L,): the distance and hit flag of each point's own ray;
-    ``step`` and ``vis_tol`` in scan units. ``region`` (face ids): where outlines are
-    looked for (the head around the face; a 1M-face scan need not be searched whole), and
-    ``bnd`` the open boundary of that region (face ids of the whole mesh).
+    ``step`` and ``vis_tol`` in scan units. Where ``normals`` are zero (off the region the
+    caller gave them for) no outline is found.
     """
     n = len(uv)
     found = np.zeros(n, dtype=bool)
@@ -156,26 +98,14 @@ def silhouette_lifts(
     face_id = np.full(n, -1, dtype=np.int64)
     bary = np.zeros((n, 3))
     centre = c2w[:3, 3]
-    faces = caster.faces if region is None else caster.faces[region]
-    gen0 = contour_generator(caster.vertices, faces, normals, centre)
-    if region is not None:  # face ids of the whole mesh
-        gen0 = Generator(gen0.points, region[gen0.face_id], gen0.bary)
+    gen = contour_generator(caster.vertices, caster.faces, normals, centre)
+    if not len(gen.points):
+        return SilhouetteLifts(found, points, face_id, bary)
+    puv, z = project(K, c2w, gen.points)  # once per view, for all its points
+    dist = np.linalg.norm(gen.points - centre, axis=1)
     for i, p in enumerate(uv):
         if not np.isfinite(p).all():
             continue
-        gen = gen0
-        if bnd is not None:
-            b = boundary_points(caster.vertices, caster.faces, bnd, K, c2w, p, radius_px)
-            gen = Generator(
-                *(
-                    np.concatenate([x, y])
-                    for x, y in zip((gen0.points, gen0.face_id, gen0.bary), (b.points, b.face_id, b.bary))
-                )
-            )
-        if not len(gen.points):
-            continue
-        puv, z = project(K, c2w, gen.points)
-        dist = np.linalg.norm(gen.points - centre, axis=1)
         d2 = np.linalg.norm(puv - p, axis=1)
         cand = (d2 <= radius_px) & (z > 0)
         if ray_hit[i]:

@@ -62,7 +62,7 @@ from headprep.imaging import face2d
 from headprep.imaging.qa import CYAN, GREEN, RED, YELLOW, contact_sheet, draw_points, legend
 from headprep.scan import units
 from headprep.scan.load import UNIT_TO_M, Scan
-from headprep.stages import contour, lift
+from headprep.stages import lift
 from headprep.stages.output_io import Png, StageOutput
 
 LOG = logging.getLogger("headprep")
@@ -318,26 +318,22 @@ def geometry_boxes(rend, points: np.ndarray, det_box: np.ndarray, has_det: np.nd
     box are learned on the views with a detection (median over them) and applied to all
     views; None when no view can teach it or the points do not project in front of every
     camera."""
+    projected = [project(rend.K[v], rend.c2w[v], points) for v in range(len(rend.view_names))]
+    if any((z <= 0).any() for _, z in projected):
+        return None
+    boxes = [_point_box(uv) for uv, _ in projected]  # (centre, size) per view
     rel = []
     for v in np.flatnonzero(has_det):
-        uv, z = project(rend.K[v], rend.c2w[v], points)
-        if (z <= 0).any():
-            continue
-        c, size = _point_box(uv)
+        c, size = boxes[v]
         b = det_box[v].astype(np.float64)
-        if size <= 0:
-            continue
-        rel.append([*(0.5 * (b[:2] + b[2:]) - c) / size, (b[2] - b[0]) / size, (b[3] - b[1]) / size])
+        if size > 0:
+            rel.append([*(0.5 * (b[:2] + b[2:]) - c) / size, (b[2] - b[0]) / size, (b[3] - b[1]) / size])
     if not rel:
         return None
     off_u, off_v, w, h = np.median(np.asarray(rel), axis=0)
-    out = np.zeros((len(rend.view_names), 4), dtype=np.int64)
+    out = np.zeros((len(boxes), 4), dtype=np.int64)
     size_px = rend.rgb_unlit.shape[2]
-    for v in range(len(out)):
-        uv, z = project(rend.K[v], rend.c2w[v], points)
-        if (z <= 0).any():
-            return None
-        c, size = _point_box(uv)
+    for v, (c, size) in enumerate(boxes):
         cu, cv = c[0] + off_u * size, c[1] + off_v * size
         box = np.rint([cu - 0.5 * w * size, cv - 0.5 * h * size, cu + 0.5 * w * size, cv + 0.5 * h * size])
         out[v] = np.clip(box, 0, size_px - 1).astype(np.int64)
@@ -459,11 +455,11 @@ def run(
     images = rend.rgb_lit if use_lit else rend.rgb_unlit
     score, box, pts2d = detect_views(images, rend.mask, cfg)
     has_det = np.isfinite(score)
-    source = np.where(has_det, DETECTOR, 0).astype(np.int8)
+    box_source = np.where(has_det, DETECTOR, 0).astype(np.int8)
     if not has_det.any() and cfg.cnn_fallback:
         score, box, pts2d = detect_views(images, rend.mask, cfg, cnn=True)
         has_det = np.isfinite(score)
-        source = np.where(has_det, CNN, 0).astype(np.int8)
+        box_source = np.where(has_det, CNN, 0).astype(np.int8)
         if has_det.any():
             LOG.info(
                 "landmarks %s: HOG found no face; the CNN detector found %d", scan.scan_id, has_det.sum()
@@ -483,7 +479,6 @@ def run(
     choice = find_unit(scan, caster, rend, pts2d, has_det, cfg)
     to_units = 1.0 / choice.m_per_unit
     depth = rend.depth.astype(np.float64)  # scan units
-    box_source = source
     # First pass without the contour: the inner points give the boxes from geometry and
     # the region of the head where the outlines are looked for.
     _, fused, _ = _lift_and_fuse(caster, rend, pts2d, has_det, box_source, cfg, to_units, depth, None)
@@ -501,19 +496,17 @@ def run(
             _predict(images, box, redo, cfg, pts2d)
     contour_opts = None
     if len(inner):
+        # Outlines are looked for on the head around the face only: the normals are those of
+        # the faces within 2x the inner landmarks' extent (zero elsewhere: no outline there).
         centre = inner.mean(axis=0)
         reach = 2.0 * np.linalg.norm(inner - centre, axis=1).max()
-        near = np.linalg.norm(scan.vertices - centre, axis=1) <= reach  # the head around the face
-        region = np.flatnonzero(near[scan.faces].any(axis=1))
-        bnd = contour.boundary(scan.faces[region])
+        near = np.linalg.norm(scan.vertices - centre, axis=1) <= reach
         contour_opts = lift.ContourOptions(
             CONTOUR,
-            vertex_normals(scan.vertices, scan.faces[region]),  # zero off the region: unused
+            vertex_normals(scan.vertices, scan.faces[near[scan.faces].any(axis=1)]),
             cfg.contour_radius_px,
             cfg.contour_step_m * to_units,
             cfg.contour_vis_tol_m * to_units,
-            contour.Boundary(bnd.edges, region[bnd.face_id]),
-            region,
         )
     lifts, fused, angles = _lift_and_fuse(
         caster, rend, pts2d, box_source > 0, box_source, cfg, to_units, depth, contour_opts

@@ -38,7 +38,7 @@ import numpy as np
 
 from headprep.geometry.cameras import pixel_rays
 from headprep.geometry.raycast import MeshRaycaster
-from headprep.stages.contour import Boundary, silhouette_lifts
+from headprep.stages.contour import silhouette_lifts
 
 RAY, SILHOUETTE = 1, 2  # Lifts.kind
 
@@ -62,14 +62,10 @@ class ContourOptions:
     """How the contour landmarks are lifted (:mod:`headprep.stages.contour`)."""
 
     index: np.ndarray  # landmark ids lifted with the silhouette rule (iBUG 0-16)
-    normals: np.ndarray  # (N, 3) vertex normals of the mesh
+    normals: np.ndarray  # (N, 3) vertex normals (zero where no outline is to be looked for)
     radius_px: float
     step: float  # scan units
     vis_tol: float  # scan units
-    boundary: Boundary | None = None  # the open edges of the region
-    region: np.ndarray | None = (
-        None  # face ids searched for outlines (None: all) of the mesh (its open edges are outlines too)
-    )
 
 
 def face_normals(vertices: np.ndarray, faces: np.ndarray, face_id: np.ndarray) -> np.ndarray:

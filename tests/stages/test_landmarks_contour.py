@@ -62,24 +62,12 @@ def test_silhouette_lift_replaces_a_missing_ray_and_keeps_a_good_hit():
         radius_px=6.0,
         step=0.05,
         vis_tol=0.01,
-        bnd=contour.boundary(f),
     )
     assert s.found.tolist() == [True, False]
     p = s.points[0]
     assert abs(np.linalg.norm(p) - R) <= 0.005 and abs(p[2] - R * R / D) <= 0.01
     puv, _ = project(K, c2w, p[None])
     assert np.linalg.norm(puv[0] - outside) <= 6.0
-
-
-def test_boundary_of_an_open_mesh():
-    v, f = _sphere()
-    assert len(contour.boundary(f).edges) == 0  # closed
-    keep = v[f].mean(axis=1)[:, 2] < 0.5  # cut the cap: one boundary loop
-    b = contour.boundary(f[keep])
-    assert len(b.edges) > 10
-    # every boundary edge is an edge of its face
-    for e, fid in zip(b.edges, b.face_id):
-        assert set(e) <= set(f[keep][fid])
 
 
 def _lifts(points: np.ndarray) -> lift.Lifts:
