@@ -62,11 +62,12 @@ from headprep.imaging import face2d
 from headprep.imaging.qa import CYAN, GREEN, RED, YELLOW, contact_sheet, draw_points, legend
 from headprep.scan import units
 from headprep.scan.load import UNIT_TO_M, Scan
-from headprep.stages import lift
+from headprep.stages import lift, mouth_gap
 from headprep.stages.output_io import Png, StageOutput
 
 LOG = logging.getLogger("headprep")
-STAGE_VERSION = 3  # 2: the unit is found here; 3: boxes from geometry, silhouette contour, weights
+STAGE_VERSION = 4  # 2: the unit is found here; 3: boxes from geometry, silhouette contour, weights;
+# 4: inner lips cast from the mouth gap's rim, the fused point is the geometric median
 N_LMK = 68
 INNER = np.arange(17, 68)  # iBUG inner points (brows, nose, eyes, mouth)
 CONTOUR = np.arange(17)  # iBUG contour (jaw line)
@@ -97,8 +98,22 @@ class Config(StageConfig):
     )
     outlier_floor_m: float = Field(0.004, ge=0.0, description="never reject lifts closer than this (m)")
     min_views: int = Field(1, ge=1, le=128, description="views needed for a valid landmark")
+    fuse_point: Literal["median", "mean"] = Field(
+        "median",
+        description="fused point: the inlier lifts' weighted geometric median or their weighted "
+        "mean, re-projected onto the surface (headprep.stages.lift)",
+    )
     backoff_m: float = Field(
         0.02, gt=0.0, description="re-projection ray starts this far in front of the point (m)"
+    )
+    lip_gap_m: float = Field(
+        0.004,
+        ge=0.0,
+        description="half width (m) of the mouth gaps bridged: an inner-lip point in one is cast "
+        "from its lip's rim (headprep.stages.mouth_gap); 0 = off",
+    )
+    lip_gap_depth_m: float = Field(
+        0.003, gt=0.0, description="a pixel this far behind the opened depth is in a gap (m)"
     )
     hole_tol_m: float = Field(
         0.01,
@@ -165,7 +180,7 @@ class Output(StageOutput):
     K: Float64[np.ndarray, "v 3 3"]  # the views' intrinsics (from render)
     c2w: Float64[np.ndarray, "v 4 4"]  # camera-to-scan poses, scan units (from render)
     lift_ok: Bool[np.ndarray, "v 68"]  # lifted: ray hit facing the camera, or a silhouette point
-    lift_kind: Int8[np.ndarray, "v 68"]  # 0 none, 1 ray hit, 2 silhouette (contour generator)
+    lift_kind: Int8[np.ndarray, "v 68"]  # 0 none, 1 ray hit, 2 silhouette, 3 ray from a mouth-gap rim
     lift_points: Float64[np.ndarray, "v 68 3"]  # per-view lifts, scan frame, scan units; 0 = none
     lmk3d: Float64[np.ndarray, "68 3"]  # fused surface points, scan frame, scan units; 0 = not valid
     valid: Bool[np.ndarray, " 68"]
@@ -173,7 +188,7 @@ class Output(StageOutput):
     face_ids: Int64[np.ndarray, " 68"]  # scan face of lmk3d, -1 = not valid
     bary: Float64[np.ndarray, "68 3"]  # barycentrics of lmk3d on face_ids
     used: Bool[np.ndarray, "68 v"]  # views whose lift entered the fused point
-    weight: Float64[np.ndarray, "68 v"]  # each view's share in the fused point (0 = unused)
+    weight: Float64[np.ndarray, "68 v"]  # each view's share in the fused point's weights (0 = unused)
     residual2d: Float64[np.ndarray, "v 68"]  # px from pts2d to the re-projected lmk3d; NaN = none
     view_angle_deg: Float64[np.ndarray, " v"]  # angle between each view and the face's front
     reason: tuple[str, ...]  # (68,) why a landmark is not valid ("" where valid)
@@ -386,11 +401,14 @@ def _predict(images: np.ndarray, boxes: np.ndarray, views, cfg: Config, pts2d: n
 
 def _lift_and_fuse(caster, rend, pts2d, has_pts, box_source, cfg, to_units, depth, contour_opts):
     """Lift every view with points, fuse the inner landmarks (weighted) and the contour."""
+    cast2d, rim = mouth_gap.bridge(
+        pts2d, has_pts, depth, rend.mask, rend.K, cfg.lip_gap_m * to_units, cfg.lip_gap_depth_m * to_units
+    )
     lifts = lift.lift_views(
         caster,
         rend.K,
         rend.c2w,
-        np.nan_to_num(pts2d),
+        np.nan_to_num(cast2d),
         has_pts,
         cfg.max_angle_deg,
         depth=depth,
@@ -398,6 +416,7 @@ def _lift_and_fuse(caster, rend, pts2d, has_pts, box_source, cfg, to_units, dept
         hole_tol=cfg.hole_tol_m * to_units,
         window=cfg.hole_window_px,
         contour=contour_opts,
+        rim=rim,
     )
     centres = rend.c2w[:, :3, 3]
     box_w = np.where(box_source == GEOMETRY, cfg.geometry_box_weight, 1.0)
@@ -410,6 +429,7 @@ def _lift_and_fuse(caster, rend, pts2d, has_pts, box_source, cfg, to_units, dept
         cfg.backoff_m * to_units,
         weights=w,
         index=INNER,
+        point=cfg.fuse_point,
     )
     # Facing weights alone first: they give the face's front, which the view weights need.
     first = fuse(lift.view_weights(lifts, np.zeros(len(centres)), box_w, cfg.facing_power, 0.0))

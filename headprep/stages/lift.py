@@ -12,13 +12,19 @@ A helper of the ``landmarks`` stage (not a stage itself: no ``SPEC``).
   depth edge (the ray misses, or passes a front surface and hits the neck behind), the
   lift is the visible point of the view's contour generator nearest to it
   (:mod:`headprep.stages.contour`); ``kind`` records which (1 ray hit, 2 silhouette).
+- **Inner lips in the mouth gap** (:mod:`headprep.stages.mouth_gap`): a point that sits in
+  the gap between the lips is cast from its lip's rim instead (``kind`` 3).
 - **Fuse** (per inner landmark): candidates are the views that have 68 points, whose ray
   hit the mesh, and where the surface faces the camera (angle between the face normal and
   the reversed ray below ``max_angle_deg``). Each candidate has a weight (how frontal the
   surface is there for that view, how frontal the face is, where the view's box came
   from: :func:`view_weights`). The weighted component-wise median is the first estimate;
   candidates farther than ``max(k * weighted median distance, floor)`` from it are
-  outliers; the weighted mean of the inliers is the fused point.
+  outliers. The fused point (``point="median"``, the default) is the inliers' weighted
+  geometric median (Weiszfeld); ``point="mean"`` takes their weighted mean. On the demo
+  truth (8 scans, pooled inner-51 error / inter-ocular distance) the median gives 2.22 %
+  where the mean gave 2.35 %, and on menpo3d's james 2.07 mm where the mean gave 2.09 mm
+  (textured); lit only, without a texture, the mean is better (2.90 vs 3.21 mm).
 - **Fuse contour** (:func:`fuse_contour`): silhouette lifts differ from view to view (each
   view has its own outline), so only views within ``max_deg`` of the face's forward
   direction count, and at least ``min_views`` of them must agree within ``agree``; the
@@ -40,7 +46,7 @@ from headprep.geometry.cameras import pixel_rays
 from headprep.geometry.raycast import MeshRaycaster
 from headprep.stages.contour import silhouette_lifts
 
-RAY, SILHOUETTE = 1, 2  # Lifts.kind
+RAY, SILHOUETTE, RIM = 1, 2, 3  # Lifts.kind (RIM: a ray hit cast from a mouth-gap rim)
 
 
 @dataclass(frozen=True)
@@ -54,7 +60,7 @@ class Lifts:
     bary: np.ndarray  # (V, L, 3) float64
     cos_view: np.ndarray  # (V, L) float64 |normal . ray| (0 for silhouette lifts)
     rays: np.ndarray  # (V, L, 3) unit ray directions, scan frame
-    kind: np.ndarray  # (V, L) int8: 0 no lift, RAY (1), SILHOUETTE (2)
+    kind: np.ndarray  # (V, L) int8: 0 no lift, RAY (1), SILHOUETTE (2), RIM (3)
 
 
 @dataclass(frozen=True)
@@ -100,6 +106,7 @@ def lift_views(
     hole_tol: float = np.inf,
     window: int = 3,
     contour: ContourOptions | None = None,
+    rim: np.ndarray | None = None,
 ) -> Lifts:
     """Cast every view's landmark rays (``pts2d`` (V, L, 2) pixels) onto the mesh.
 
@@ -108,7 +115,8 @@ def lift_views(
     refused: its ray went through a hole in the scan (e.g. an eye corner reading the
     inside of the skull). Hits on back faces (for this mesh's dominant winding) are refused
     for the same reason. With ``contour``, those landmarks get silhouette lifts where
-    their 2D point sits on a depth edge (module docstring).
+    their 2D point sits on a depth edge (module docstring). ``rim`` (V, L) marks the points
+    that :func:`headprep.stages.mouth_gap.bridge` moved to a rim: their ray lifts get kind 3.
     """
     n_views, n_lmk = pts2d.shape[:2]
     shape = (n_views, n_lmk)
@@ -171,6 +179,8 @@ def lift_views(
         hit[:, ix] = front
         ok[:, ix] = front
     kind = np.where(ok, RAY, 0).astype(np.int8)
+    if rim is not None:
+        kind[ok & rim] = RIM
     for v, s in sil:
         ix = contour.index[s.found]
         ok[v, ix] = hit[v, ix] = True
@@ -202,6 +212,18 @@ def _weighted_median(x: np.ndarray, w: np.ndarray) -> np.ndarray:
         c = np.cumsum(w[o])
         out[d] = x[o[np.searchsorted(c, 0.5 * c[-1])], d]
     return out
+
+
+def _geometric_median(x: np.ndarray, w: np.ndarray, iters: int = 50, eps: float = 1e-9) -> np.ndarray:
+    """Weighted geometric median of (N, D) ``x`` (Weiszfeld's iteration from the weighted mean)."""
+    g = (w[:, None] * x).sum(0) / w.sum()
+    for _ in range(iters):
+        a = w / np.maximum(np.linalg.norm(x - g, axis=1), eps)
+        g_new = (a[:, None] * x).sum(0) / a.sum()
+        if np.linalg.norm(g_new - g) <= eps:
+            return g_new
+        g = g_new
+    return g
 
 
 def face_forward(points: np.ndarray, valid: np.ndarray, centres: np.ndarray) -> np.ndarray | None:
@@ -249,9 +271,13 @@ def fuse(
     backoff: float,
     weights: np.ndarray | None = None,
     index: np.ndarray | None = None,
+    point: str = "median",
 ) -> Fused:
     """Robust weighted per-landmark fusion of the landmarks ``index`` (default all; the
-    rest stay invalid); see the module docstring. Lengths in scan units."""
+    rest stay invalid); see the module docstring. Lengths in scan units. ``point``:
+    "median" (weighted geometric median) or "mean" of the inliers."""
+    if point not in ("median", "mean"):
+        raise ValueError(f"fuse: point must be 'median' or 'mean', not {point!r}")
     n_views, n_lmk = lifts.ok.shape
     w_all = np.ones((n_views, n_lmk)) if weights is None else weights
     out = _empty(n_lmk, n_views)
@@ -268,9 +294,9 @@ def fuse(
             out["reason"][k] = f"{int(inl.sum())} of {len(views)} views agree (needs {min_views})"
             continue
         views, cand, w = views[inl], cand[inl], w[inl]
-        fused = (w[:, None] * cand).sum(0) / w.sum()
         out["used"][k, views] = True
         out["weight"][k, views] = w / w.sum()
+        fused = _geometric_median(cand, w) if point == "median" else (w[:, None] * cand).sum(0) / w.sum()
         out["spread"][k] = float(np.sqrt(np.average(np.sum((cand - fused) ** 2, axis=1), weights=w)))
         # Re-project onto the surface along the inliers' mean viewing direction.
         d = (w[:, None] * lifts.rays[views, k]).sum(0)

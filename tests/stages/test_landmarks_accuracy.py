@@ -46,8 +46,8 @@ def test_demo_scans_landmarks(demo_data):
 
     The median over all inner-51 landmarks of all demo scans (each error relative to its
     scan's outer inter-ocular distance) must be <= 3 %; no single scan may exceed 4 %
-    (measured on 8 demo scans: 1.8-2.3 %, one at 3.2 %: dlib's own 2D error on that
-    face's frontal render is 3.1 %).
+    (measured on 8 demo scans: 1.6-2.4 %, one at 3.1 %: dlib's own 2D error on that
+    face's most frontal render is 2.4 %, 3.0 % on the others; pooled 2.22 %).
     """
     from headprep.artifacts import load_npz
     from headprep.scan.manifest import read_manifest

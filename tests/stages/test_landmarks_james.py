@@ -14,7 +14,7 @@ from headprep.stages import landmarks, render
 pytestmark = pytest.mark.network
 
 JAMES_UP, JAMES_FORWARD = "+y", "+z"  # found by inspection: chin at -y, nose tip at max z
-MAX_INNER_MM = 2.5  # textured; measured 2.09 mm (2.87 before the weighted fusion, issue 14)
+MAX_INNER_MM = 2.5  # textured; measured 2.07 mm (2.87 before the weighted fusion, issue 14)
 
 
 @pytest.fixture(scope="module")
@@ -51,7 +51,7 @@ def test_james_untextured_lit_only(james, james_truth):
         f"median {jaw:.1f} mm, scores {np.round(out.score, 2).tolist()}, boxes {out.box_source.tolist()}"
     )
     assert r.color_source == "none" and out.image_kind == "lit"
-    assert inner <= 1.5 * MAX_INNER_MM  # measured 2.90 mm
+    assert inner <= 1.5 * MAX_INNER_MM  # measured 3.21 mm (2.90 with landmarks.fuse_point = "mean")
 
 
 def test_james_orientation_probe(james):
