@@ -48,7 +48,7 @@ def winding_numbers(vertices: np.ndarray, faces: np.ndarray, queries: np.ndarray
     # (2.8x faster on 200k sample points against a 100k-face scan; each query's number is
     # computed on its own, so the values are bit-identical to the unordered call).
     order = morton_order(Q)
-    out = np.empty(len(Q))
+    out = np.zeros(len(Q))
     out[order] = igl.fast_winding_number(V, F, np.ascontiguousarray(Q[order]))
     return out
 
