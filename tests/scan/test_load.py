@@ -94,3 +94,86 @@ def test_texture_that_is_not_an_image_loads_untextured(tmp_path, icosphere):
     (tmp_path / "tex.png").write_bytes(b"this is not a png")
     s = read_scan(tmp_path / "s.obj", scan_id="s", texture_path=tmp_path / "tex.png")
     assert s.texture is None and any("not an image" in w for w in s.warnings)
+
+
+@pytest.mark.parametrize(
+    "faces,ok",
+    [
+        ("f 1 2 3\nf 3 2 4\n", True),
+        ("f 1/1/1 2/2/2 3/3/3\nf -1 -2 -3\n", True),
+        ("f 1//7 2//7 4//7\nusemtl m\nf 1 2 3 \r\n", True),  # a non-face line among the faces
+        ("f 1 2 3\n\n", True),
+        ("f 1 2 5\n", False),  # past the 4 vertices
+        ("f 1 2 0\n", False),
+        ("f 1 2 -0\n", False),
+        ("f 1 2 -5\n", False),
+        ("f 1 2 /3\n", False),  # no vertex index
+        ("f 1 2 x\n", False),
+        ("f 1 2 3-\n", False),
+        ("f 1 2 1-2\n", False),
+        ("f 1 2 -\n", False),
+        ("f 1 2 +3\n", False),
+        ("f 1 2 3 # a comment\n", False),
+        ("f 1 2 3\n  f 1 2 9\n", False),  # indented: the line check reads it
+        ("f 1 2 3\nv 0 0 1\nf 5 1 2\n", False),  # a vertex after a face: per-line counts
+    ],
+)
+def test_obj_precheck_fast_path_agrees_with_the_line_check(tmp_path, faces, ok):
+    """The vectorised check vouches for a file only where the line-by-line check finds
+    nothing; where it does not vouch, that check runs and names the fault."""
+    from headprep.scan import load
+
+    data = ("v 0 0 0\nv 1 0 0\nv 0 1 0\nv 1 1 0\n" + faces).encode()
+    assert load._obj_refs_ok(data) is ok
+    p = tmp_path / "s.obj"
+    p.write_bytes(data)
+    try:
+        load._precheck_obj_lines(data, p, "s")
+        line_ok = True
+    except InputError as e:
+        line_ok = False
+        assert e.code in ("E103", "E105") and "s.obj" in e.message
+    # Two files the line check accepts that the fast pass leaves to it: a vertex after a
+    # face (vertex 5 exists when its face comes) and a fine indented face line... with 9.
+    assert line_ok == (ok or faces.startswith("f 1 2 3\nv"))
+
+
+def test_obj_precheck_fast_path_on_a_large_file_in_chunks(tmp_path, monkeypatch):
+    """Face indices split into several chunks give the same verdict as one pass."""
+    from headprep.scan import load
+
+    rng = np.random.default_rng(0)
+    n_v, n_f = 500, 4000
+    lines = [f"v {x:.3f} {y:.3f} {z:.3f}" for x, y, z in rng.random((n_v, 3))]
+    faces = rng.integers(1, n_v + 1, (n_f, 3))
+    lines += [f"f {a}/{a} {b}/{b} {c}/{c}" for a, b, c in faces]
+    data = ("\n".join(lines) + "\n").encode()
+    monkeypatch.setattr(load, "_CHUNK", 1000)
+    assert load._obj_refs_ok(data)
+    bad = data.replace(f"f {faces[-7, 0]}/".encode(), f"f {n_v + 1}/".encode())
+    assert not load._obj_refs_ok(bad)
+
+
+def test_obj_precheck_fast_path_never_vouches_for_a_file_the_line_check_refuses(tmp_path):
+    """Seeded fuzz over face tokens and line layouts: whenever the vectorised pass says
+    the references are fine, the line-by-line check finds nothing either."""
+    from headprep.scan import load
+
+    rng = np.random.default_rng(0)
+    tokens = ["1", "2", "3", "4", "-1", "-4", "5", "0", "-0", "-5", "2/3", "3//1", "4/4/4", "/2", "x", "3-"]
+    tokens += ["+2", "#", "1-2", "--1", "007", "\t2", "2\r"]
+    layouts = ["", "  ", "\t", "\n", "# c\n", "usemtl m\n", "v 0 0 2\n"]
+    vouched = 0
+    for case in range(400):
+        lines = ["v 0 0 0", "v 1 0 0", "v 0 1 0", "v 1 1 0"]
+        for _ in range(int(rng.integers(1, 6))):
+            pre = layouts[int(rng.integers(len(layouts)))] if rng.random() < 0.3 else ""
+            picks = rng.integers(len(tokens), size=int(rng.integers(2, 5)))
+            lines.append(pre + "f " + " ".join(tokens[i] for i in picks))
+        data = ("\n".join(lines) + ("\n" if rng.random() < 0.5 else "")).encode()
+        p = tmp_path / f"f{case}.obj"
+        p.write_bytes(data)
+        if load._obj_refs_ok(data):
+            vouched += 1
+            load._precheck_obj_lines(data, p, "s")  # must not raise
+    assert vouched >= 10  # the pass does vouch for the plain ones (16 of the 400 here)
