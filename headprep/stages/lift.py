@@ -214,15 +214,32 @@ def _weighted_median(x: np.ndarray, w: np.ndarray) -> np.ndarray:
     return out
 
 
-def _geometric_median(x: np.ndarray, w: np.ndarray, iters: int = 50, eps: float = 1e-9) -> np.ndarray:
-    """Weighted geometric median of (N, D) ``x`` (Weiszfeld's iteration from the weighted mean)."""
-    g = (w[:, None] * x).sum(0) / w.sum()
+def _geometric_median(x: np.ndarray, w: np.ndarray, iters: int = 50, rtol: float = 1e-6) -> np.ndarray:
+    """Weighted geometric median of (N, D) ``x`` (see :func:`geometric_medians`)."""
+    return geometric_medians(x[None], w[None], iters, rtol)[0]
+
+
+def geometric_medians(x: np.ndarray, w: np.ndarray, iters: int = 50, rtol: float = 1e-6) -> np.ndarray:
+    """(L, D) weighted geometric medians of L point sets ``x`` (L, N, D), weights ``w`` (L, N)
+    (0 = padding). Weiszfeld's iteration from the weighted mean, per set until a step is
+    below ``rtol`` x its points' mean distance from the start, or ``iters`` steps."""
+    x = np.asarray(x, dtype=np.float64)
+    w = np.asarray(w, dtype=np.float64)
+    real = w > 0
+    g = (w[..., None] * x).sum(1) / w.sum(1)[:, None]
+    d = np.linalg.norm(x - g[:, None], axis=2)
+    tol = rtol * np.where(real, d, 0.0).sum(1) / np.maximum(real.sum(1), 1)
+    floor = np.maximum(tol, 1e-300)[:, None]
+    active = np.ones(len(x), dtype=bool)
     for _ in range(iters):
-        a = w / np.maximum(np.linalg.norm(x - g, axis=1), eps)
-        g_new = (a[:, None] * x).sum(0) / a.sum()
-        if np.linalg.norm(g_new - g) <= eps:
-            return g_new
-        g = g_new
+        a = w / np.maximum(d, floor)
+        g_new = (a[..., None] * x).sum(1) / a.sum(1)[:, None]
+        step = np.linalg.norm(g_new - g, axis=1)
+        g = np.where(active[:, None], g_new, g)
+        active &= step > tol
+        if not active.any():
+            break
+        d = np.linalg.norm(x - g[:, None], axis=2)
     return g
 
 
@@ -281,6 +298,7 @@ def fuse(
     n_views, n_lmk = lifts.ok.shape
     w_all = np.ones((n_views, n_lmk)) if weights is None else weights
     out = _empty(n_lmk, n_views)
+    kept = []  # (landmark, inlier views) of the landmarks that fuse
     for k in range(n_lmk) if index is None else index:
         views = np.flatnonzero(lifts.ok[:, k] & (w_all[:, k] > 0))
         if len(views) < max(min_views, 1):
@@ -293,19 +311,29 @@ def fuse(
         if inl.sum() < min_views:
             out["reason"][k] = f"{int(inl.sum())} of {len(views)} views agree (needs {min_views})"
             continue
-        views, cand, w = views[inl], cand[inl], w[inl]
+        kept.append((int(k), views[inl]))
+    if not kept:
+        return _done(out)
+    # All fusing landmarks at once: their inliers padded to the same count (weight 0).
+    X = np.zeros((len(kept), n_views, 3))
+    W = np.zeros((len(kept), n_views))
+    R = np.zeros((len(kept), 3))
+    for i, (k, views) in enumerate(kept):
+        X[i, : len(views)], W[i, : len(views)] = lifts.points[views, k], w_all[views, k]
+        R[i] = (W[i, : len(views), None] * lifts.rays[views, k]).sum(0)
+    fused = geometric_medians(X, W) if point == "median" else (W[..., None] * X).sum(1) / W.sum(1)[:, None]
+    # Re-project onto the surface along the inliers' mean viewing direction.
+    R /= np.linalg.norm(R, axis=1, keepdims=True)
+    h = caster.cast(fused - backoff * R, R)
+    for i, (k, views) in enumerate(kept):
+        cand, w = X[i, : len(views)], W[i, : len(views)]
         out["used"][k, views] = True
         out["weight"][k, views] = w / w.sum()
-        fused = _geometric_median(cand, w) if point == "median" else (w[:, None] * cand).sum(0) / w.sum()
-        out["spread"][k] = float(np.sqrt(np.average(np.sum((cand - fused) ** 2, axis=1), weights=w)))
-        # Re-project onto the surface along the inliers' mean viewing direction.
-        d = (w[:, None] * lifts.rays[views, k]).sum(0)
-        d /= np.linalg.norm(d)
-        h = caster.cast(fused - backoff * d, d[None])
-        if h.hit[0] and abs(h.t[0] - backoff) <= backoff:
-            fid, b = h.face_id[0], h.bary[0]
+        out["spread"][k] = float(np.sqrt(np.average(np.sum((cand - fused[i]) ** 2, axis=1), weights=w)))
+        if h.hit[i] and abs(h.t[i] - backoff) <= backoff:
+            fid, b = h.face_id[i], h.bary[i]
         else:
-            j = int(np.argmin(np.linalg.norm(cand - fused, axis=1)))
+            j = int(np.argmin(np.linalg.norm(cand - fused[i], axis=1)))
             fid, b = lifts.face_id[views[j], k], lifts.bary[views[j], k]
         _set(out, k, caster, fid, b)
     return _done(out)
