@@ -16,6 +16,9 @@ from headprep.stages import landmarks, render
 MAX_INNER_IOD = 0.03  # median inner-51 error / outer inter-ocular distance (iBUG 36-45)
 MAX_SCAN_INNER_IOD = 0.04  # the same, for the worst single demo scan
 MAX_CONTOUR_IOD = 0.10  # median error of the valid contour points / IOD, every demo scan
+# The demo scans of the test data (3): measured pooled 2.52 %, worst scan 3.06 % (demo001)
+DEMO_POOLED_IOD = 0.028
+DEMO_SCAN_IOD = 0.035
 
 
 def _run(scan, render_cfg=None, lmk_cfg=None):
@@ -45,7 +48,7 @@ def test_demo_scans_landmarks(demo_data):
     """Demo scans (mm, +y up, face along +z, with hair, shoulders, noise and holes).
 
     The median over all inner-51 landmarks of all demo scans (each error relative to its
-    scan's outer inter-ocular distance) must be <= 3 %; no single scan may exceed 4 %
+    scan's outer inter-ocular distance) must be <= 2.8 %; no single scan may exceed 3.5 %
     (measured on 8 demo scans: 1.6-2.4 %, one at 3.1 %: dlib's own 2D error on that
     face's most frontal render is 2.4 %, 3.0 % on the others; pooled 2.22 %).
     """
@@ -88,8 +91,8 @@ def test_demo_scans_landmarks(demo_data):
         assert np.isfinite(out.residual2d[:, out.valid]).all()
         assert all(bool(r) != bool(ok) for r, ok in zip(out.reason, out.valid))
     print(f"demo pooled inner-51 median {100 * np.median(np.concatenate(pooled)):.2f} % IOD")
-    assert np.median(np.concatenate(pooled)) <= MAX_INNER_IOD
-    assert max(ratios) <= MAX_SCAN_INNER_IOD
+    assert np.median(np.concatenate(pooled)) <= DEMO_POOLED_IOD
+    assert max(ratios) <= DEMO_SCAN_IOD
     # Contour points marked valid lie within 10 % IOD (median) on every scan; a scan that
     # faces a camera within 10 deg has at least 12 of 17 valid (measured on 8 demo scans:
     # valid medians 5.2-9.1 %, 10-15 valid; demo001, 12 deg off, has 5).
