@@ -23,7 +23,6 @@ import json
 import logging
 import os
 import re
-import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -297,6 +296,7 @@ _INDEX_BYTE = np.zeros(256, dtype=bool)
 _INDEX_BYTE[list(b" 0123456789-")] = True
 _INDENTED = re.compile(rb"\n[ \t\r\x0b\x0c]")
 _CHUNK = 1 << 23  # bytes of face indices parsed at a time (bounds the temporaries)
+_INDEX = re.compile(rb"-?[0-9]+")  # a face token's vertex index
 
 
 def _precheck_obj(path: Path, sid: str) -> None:
@@ -359,30 +359,19 @@ def _first_indices(chunk: np.ndarray) -> np.ndarray | None:
     since_ws = np.maximum.accumulate(np.where(ws, seen, 0))  # ... up to the last separator
     keep = seen == since_ws  # no slash yet in this token
     kept = np.where(ws, ord(" "), chunk)[keep]
-    if not _INDEX_BYTE[kept].all():
-        return None  # e.g. "+3", "x", "#": not what int() and isdigit() accept
-    digits = kept.tobytes()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # a token it cannot read ends the parse: caught below
-        try:
-            idx = np.fromstring(digits, dtype=np.int64, sep=" ")
-        except ValueError:
-            return None
-    # A token with no index ("/2"), or one numpy reads differently from int() ("3-", "--1").
-    kept_ws = kept == ord(" ")
-    n_kept = int(np.count_nonzero(~kept_ws & np.concatenate([[True], kept_ws[:-1]]))) if len(kept) else 0
-    if len(idx) != n_tokens or n_kept != n_tokens:
+    if not len(kept) or not _INDEX_BYTE[kept].all():
+        return None  # e.g. "+3", "x", "#": not a plain integer
+    # Every token must read as -?[0-9]+: a '-' only first, and followed by a digit.
+    gap = kept == ord(" ")
+    minus = kept == ord("-")
+    first = np.concatenate([[True], gap[:-1]])
+    digit_next = np.concatenate([~gap[1:] & ~minus[1:], [False]])
+    if not np.all(~minus | (first & digit_next)):
         return None
-    if any(t.lstrip(b"-") == b"" or not t.lstrip(b"-").isdigit() for t in _odd_tokens(digits)):
-        return None
-    return idx
-
-
-def _odd_tokens(digits: bytes) -> list[bytes]:
-    """Tokens with a '-' anywhere but first (int() refuses them; numpy may not)."""
-    if b"-" not in digits:
-        return []
-    return [t for t in digits.split() if b"-" in t[1:] or t == b"-"]
+    if int(np.count_nonzero(~gap & first)) != n_tokens:
+        return None  # a token with no index ("/2")
+    idx = np.fromstring(kept.tobytes(), dtype=np.int64, sep=" ")
+    return idx if len(idx) == n_tokens else None
 
 
 def _obj_last_line_ok(data: bytes) -> bool:
@@ -406,7 +395,8 @@ def _precheck_obj_lines(data: bytes, path: Path, sid: str) -> None:
             n_vertices += 1
         elif line.startswith(b"f "):
             for p in line.split()[1:]:
-                idx = int(p.split(b"/")[0]) if p.split(b"/")[0].lstrip(b"-").isdigit() else 0
+                head = p.split(b"/")[0]
+                idx = int(head) if _INDEX.fullmatch(head) else 0  # "--1", "3-", "+2", "x": 0
                 if idx == 0 or idx > n_vertices or -idx > n_vertices:
                     raise _err(
                         "E105" if idx else "E103",

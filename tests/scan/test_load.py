@@ -110,6 +110,7 @@ def test_texture_that_is_not_an_image_loads_untextured(tmp_path, icosphere):
         ("f 1 2 /3\n", False),  # no vertex index
         ("f 1 2 x\n", False),
         ("f 1 2 3-\n", False),
+        ("f 1 2 --1\n", False),  # int() refuses it: a coded E103, not a ValueError
         ("f 1 2 1-2\n", False),
         ("f 1 2 -\n", False),
         ("f 1 2 +3\n", False),
@@ -133,8 +134,8 @@ def test_obj_precheck_fast_path_agrees_with_the_line_check(tmp_path, faces, ok):
     except InputError as e:
         line_ok = False
         assert e.code in ("E103", "E105") and "s.obj" in e.message
-    # Two files the line check accepts that the fast pass leaves to it: a vertex after a
-    # face (vertex 5 exists when its face comes) and a fine indented face line... with 9.
+    # The one file here that the line check accepts and the fast pass leaves to it: a
+    # vertex after a face (vertex 5 exists when its face comes).
     assert line_ok == (ok or faces.startswith("f 1 2 3\nv"))
 
 
