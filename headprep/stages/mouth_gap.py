@@ -28,8 +28,7 @@ LIPS = np.arange(48, 68)
 def gap_mask(depth: np.ndarray, mask: np.ndarray, radius_px: int, depth_tol: float) -> np.ndarray:
     """(H, W) bool: covered pixels more than ``depth_tol`` behind the opened depth."""
     d = np.where(mask, depth, np.inf)
-    size = 2 * radius_px + 1
-    opened = ndimage.grey_dilation(ndimage.grey_erosion(d, size=size), size=size)
+    opened = ndimage.grey_opening(d, size=2 * radius_px + 1)
     with np.errstate(invalid="ignore"):
         return mask & (d - opened > depth_tol)
 
