@@ -68,6 +68,7 @@ class FlameJacobian:
         self._JS = torch.einsum("jv,vdk->jdk", layer.J_regressor, layer.shapedirs)  # (J, 3, K)
         self._J0 = layer.J_regressor @ layer.v_template  # (J, 3)
         self._parents = layer.parents.numpy()
+        self._rows_cache: _Rows | None = None
 
     def _split(self, x: np.ndarray):
         L = self.layout
@@ -95,45 +96,81 @@ class FlameJacobian:
         verts, _, _ = self._skin(pose, v_shaped, joints)
         return (np.exp(log_s) * (verts + transl)).numpy()
 
-    def vertices_and_jacobian(self, x: np.ndarray, active: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Model points (V, 3) and the Jacobian (V, 3, len(active)) for the active entries."""
-        L = self.layout
+    def _rows(self, vids: np.ndarray | None) -> _Rows:
+        """The per-vertex bases at ``vids`` (all vertices for None), kept while ``vids`` repeats
+        (the solver asks for the same rows until its correspondences change)."""
+        key = None if vids is None else np.asarray(vids, dtype=np.int64)
+        last = self._rows_cache
+        if last is not None and (
+            (key is None and last.vids is None)
+            or (key is not None and last.vids is not None and np.array_equal(key, last.vids))
+        ):
+            return last
         ly = self.layer
+        W = ly.weights.numpy()
+        S = self._S.numpy()
+        V = W.shape[0]
+        P = ly.posedirs.numpy().reshape(-1, V, 3)  # (36, V, 3)
+        if key is not None:
+            W, S, P = W[key], S[key], P[:, key]
+        self._rows_cache = _Rows(key, np.ascontiguousarray(W), np.ascontiguousarray(S), np.ascontiguousarray(P))
+        return self._rows_cache
+
+    def vertices_and_jacobian(
+        self, x: np.ndarray, active: np.ndarray, vids: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Model points (V, 3) and the Jacobian (U, 3, len(active)) for the active entries at the
+        vertices ``vids`` (U of them; all V, in order, when None).
+
+        Only the rows asked for are computed (a fit's residuals touch a few thousand of the
+        vertices), in numpy float64, every block written straight into one output array.
+        """
+        L = self.layout
         coeffs, pose, transl, log_s = self._split(x)
-        v_shaped = ly.v_template + self._S @ coeffs
+        v_shaped = self.layer.v_template + self._S @ coeffs
         joints = self._J0 + self._JS @ coeffs
-        verts, A, v_posed = self._skin(pose, v_shaped, joints)
-        V = verts.shape[0]
-        index = np.arange(L.size)
-        needed = [n for n in L.slices if np.isin(index[L.slices[n]], active).any()]
-        M = torch.einsum("vj,jab->vab", ly.weights, A[:, :3, :3])  # blended rotation per vertex
-        kin = pose_kinematics(pose.numpy(), joints.numpy(), self._parents)
-        blocks: dict[str, torch.Tensor] = {}
-        if set(needed) & set(POSE_NAMES):
-            dA = torch.as_tensor(kin.dA)  # (J, 15, 3, 4)
-            # skinning: sum_k w_vk (dR_k v_posed + dt_k); correctives: M_v (P_v dfeat)
-            jp = torch.einsum("vk,kpab,vb->vap", ly.weights, dA[..., :3], v_posed)
-            jp += torch.einsum("vk,kpa->vap", ly.weights, dA[..., 3])
-            dposed = (torch.as_tensor(kin.dfeat) @ ly.posedirs).reshape(15, V, 3)
-            jp += torch.einsum("vab,pvb->vap", M, dposed)
-            for i, name in enumerate(POSE_NAMES):
-                blocks[name] = jp[:, :, 3 * i : 3 * i + 3]
-        if set(needed) & {"betas", "expression"}:
-            # coefficients enter linearly: M_v S_v + sum_k w_vk (dtA_k/dJ) (J_reg S)
-            dtA_dc = torch.einsum("iajd,jdk->iak", torch.as_tensor(kin.dtA_dJ), self._JS)  # (J, 3, K)
-            jc = torch.bmm(M, self._S) + torch.einsum("vj,jak->vak", ly.weights, dtA_dc)
-            blocks["betas"], blocks["expression"] = jc[:, :, : L.n_shape], jc[:, :, L.n_shape :]
-        blocks["transl"] = torch.eye(3, dtype=torch.float64).expand(V, 3, 3)
+        verts_t, A_t, v_posed_t = self._skin(pose, v_shaped, joints)
         scale = float(np.exp(log_s))
-        pts = scale * (verts + transl)
-        blocks["log_scale"] = pts[:, :, None]
-        jac = torch.cat([blocks[n] for n in needed], dim=2)
+        pts = (scale * (verts_t + transl)).numpy()
+        rows = self._rows(vids)
+        W, A = rows.W, A_t.numpy()
+        v_posed = v_posed_t.numpy() if vids is None else v_posed_t.numpy()[rows.vids]
+        U, J = W.shape
+        index = np.arange(L.size)
+        needed = {n for n in L.slices if np.isin(index[L.slices[n]], active).any()}
+        M = (W @ A[:, :3, :3].reshape(J, 9)).reshape(U, 3, 3)  # blended rotation per vertex
+        jac = np.zeros((U, 3, L.size))
+        kin = pose_kinematics(pose.numpy(), joints.numpy(), self._parents)
+        if needed & set(POSE_NAMES):
+            # skinning: sum_k w_vk (dR_k v_posed + dt_k); correctives: M_v (P_v dfeat)
+            dR = (W @ kin.dA[..., :3].reshape(J, -1)).reshape(U, 15, 3, 3)
+            jp = np.einsum("vpab,vb->vap", dR, v_posed)
+            jp += (W @ kin.dA[..., 3].reshape(J, -1)).reshape(U, 15, 3).transpose(0, 2, 1)
+            dposed = (kin.dfeat @ rows.P.reshape(rows.P.shape[0], -1)).reshape(15, U, 3)
+            jp += np.einsum("vab,pvb->vap", M, dposed)
+            for i, name in enumerate(POSE_NAMES):
+                jac[:, :, L.slices[name]] = jp[:, :, 3 * i : 3 * i + 3]
+        if needed & {"betas", "expression"}:
+            # coefficients enter linearly: M_v S_v + sum_k w_vk (dtA_k/dJ) (J_reg S)
+            dtA_dc = np.einsum("iajd,jdk->iak", kin.dtA_dJ, self._JS.numpy())  # (J, 3, K)
+            coeff = jac[:, :, L.slices["betas"].start : L.slices["expression"].stop]
+            np.matmul(M, rows.S, out=coeff)
+            coeff += (W @ dtA_dc.reshape(J, -1)).reshape(U, 3, -1)
+        jac[:, :, L.slices["transl"]] = np.eye(3)
         if scale != 1.0:
-            jac[:, :, [n != "log_scale" for n in needed for _ in index[L.slices[n]]]] *= scale
-        cover = np.concatenate([index[L.slices[n]] for n in needed])
-        if not np.array_equal(cover, active):
-            jac = jac[:, :, torch.as_tensor(np.searchsorted(cover, active))]
-        return pts.numpy(), jac.numpy()
+            jac *= scale  # every block but log_scale's, which is set next
+        jac[:, :, L.slices["log_scale"]] = (pts if vids is None else pts[rows.vids])[:, :, None]
+        if not np.array_equal(active, index):
+            jac = jac[:, :, np.asarray(active)]
+        return pts, jac
+
+
+class _Rows:
+    """Per-vertex bases at a set of vertex ids: skinning weights W (U, J), blend shapes S
+    (U, 3, K), pose correctives P (36, U, 3)."""
+
+    def __init__(self, vids, W, S, P):
+        self.vids, self.W, self.S, self.P = vids, W, S, P
 
 
 def rodrigues_derivative(r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -256,6 +256,9 @@ class Problem:
         self.b = np.concatenate(b)
         self.row_w = np.concatenate(wts)
         self.robust = np.concatenate(kind) == 0
+        # the Jacobian is only needed at the vertices some residual touches
+        self.used = np.unique(self.A.indices // 3)
+        self.A_used = self.A[:, (3 * self.used[:, None] + np.arange(3)).reshape(-1)]
 
     # -- energy ----------------------------------------------------------------------------
     def residuals(self, verts: np.ndarray) -> np.ndarray:
@@ -268,11 +271,11 @@ class Problem:
         return float(self.row_w @ data + self.prior_w @ (x * x))
 
     def normal_equations(self, x: np.ndarray, active: np.ndarray):
-        verts, Jv = self.model.vertices_and_jacobian(x, active)
+        verts, Jv = self.model.vertices_and_jacobian(x, active, self.used)
         r = self.residuals(verts)
         w = self.row_w * np.where(self.robust, gm_irls(r, self.w.knee), 1.0)
         sw = np.sqrt(w)
-        G = (sp.diags(sw) @ self.A) @ Jv.reshape(3 * self.V, -1)  # (R, P)
+        G = (sp.diags(sw) @ self.A_used) @ Jv.reshape(3 * len(self.used), -1)  # (R, P)
         H = G.T @ G
         g = G.T @ (sw * r)
         pw = self.prior_w[active]

@@ -63,3 +63,12 @@ def test_jacobian_matches_autograd(rand_flame):
     x0 = np.zeros(L.size)
     ref0 = torch.autograd.functional.jacobian(f, torch.as_tensor(x0)).numpy()
     np.testing.assert_allclose(fj.vertices_and_jacobian(x0, active)[1], ref0, rtol=0, atol=TOL.lbs64)
+    # only some vertices' rows (what the solver asks for), in any active order, then the full
+    # set again (the per-vertex bases are cached between calls with the same ids)
+    vids = np.sort(np.random.default_rng(2).choice(len(verts), size=len(verts) // 3, replace=False))
+    back = sub[::-1].copy()
+    pts_v, jac_v = fj.vertices_and_jacobian(x, back, vids)
+    np.testing.assert_allclose(pts_v, verts, rtol=0, atol=TOL.f64)
+    np.testing.assert_allclose(jac_v, ref[vids][:, :, back], rtol=0, atol=TOL.lbs64)
+    np.testing.assert_allclose(fj.vertices_and_jacobian(x, back, vids)[1], jac_v, rtol=0, atol=0)
+    np.testing.assert_allclose(fj.vertices_and_jacobian(x, active)[1], jac, rtol=0, atol=0)
