@@ -113,7 +113,8 @@ class FlameJacobian:
         P = ly.posedirs.numpy().reshape(-1, V, 3)  # (36, V, 3)
         if key is not None:
             W, S, P = W[key], S[key], P[:, key]
-        self._rows_cache = _Rows(key, np.ascontiguousarray(W), np.ascontiguousarray(S), np.ascontiguousarray(P))
+        c = np.ascontiguousarray
+        self._rows_cache = _Rows(key, c(W), c(S), c(P))
         return self._rows_cache
 
     def vertices_and_jacobian(
