@@ -34,6 +34,22 @@ class Hits:
 class MeshRaycaster:
     """First-hit ray queries on a fixed mesh (builds the BVH once)."""
 
+    _last: tuple | None = None  # (vertices, faces, caster) of the last :meth:`shared` call
+
+    @classmethod
+    def shared(cls, vertices: np.ndarray, faces: np.ndarray) -> MeshRaycaster:
+        """The caster of these arrays, built once while the same read-only arrays come back
+        (the stages of one scan's chain get the same frozen scan: render and landmarks
+        then share one BVH, ~0.8 s at 1M faces). Writable arrays always get a new caster:
+        their contents could have changed since."""
+        frozen = all(isinstance(a, np.ndarray) and not a.flags.writeable for a in (vertices, faces))
+        last = cls._last
+        if frozen and last is not None and last[0] is vertices and last[1] is faces:
+            return last[2]
+        caster = cls(vertices, faces)
+        cls._last = (vertices, faces, caster) if frozen else None
+        return caster
+
     def __init__(self, vertices: np.ndarray, faces: np.ndarray) -> None:
         from embreex import rtcore_scene
         from embreex.mesh_construction import TriangleMesh

@@ -35,22 +35,38 @@ def orientation_sign(vertices: np.ndarray, faces: np.ndarray) -> float:
     return 1.0 if vol >= 0 else -1.0
 
 
+class WindingTree:
+    """libigl's fast-winding-number tree of one mesh, built once for several query sets
+    (``igl.FastWindingNumberBVH``: the same numbers as ``igl.fast_winding_number``, bit for
+    bit, without rebuilding the tree per call; the build is ~0.8 s of a 1M-face scan)."""
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray) -> None:
+        import igl
+
+        self._bvh = igl.FastWindingNumberBVH()
+        self._bvh.init(
+            np.ascontiguousarray(vertices, dtype=np.float64), np.ascontiguousarray(faces, dtype=np.int64)
+        )
+
+    def __call__(self, queries: np.ndarray) -> np.ndarray:
+        """(Q,) fast generalised winding numbers of ``queries`` (float64)."""
+        Q = np.ascontiguousarray(queries, dtype=np.float64)
+        if len(Q) == 0:
+            return np.zeros(0)
+        # Queries in Morton order: the tree walks of neighbouring queries share cache lines
+        # (2.8x faster on 200k sample points against a 100k-face scan; each query's number is
+        # computed on its own, so the values are bit-identical to the unordered call).
+        order = morton_order(Q)
+        out = np.zeros(len(Q))
+        out[order] = self._bvh.winding_number(np.ascontiguousarray(Q[order]))
+        return out
+
+
 def winding_numbers(vertices: np.ndarray, faces: np.ndarray, queries: np.ndarray) -> np.ndarray:
     """(Q,) fast generalised winding numbers of ``queries`` w.r.t. the mesh (float64)."""
-    import igl
-
-    V = np.ascontiguousarray(vertices, dtype=np.float64)
-    F = np.ascontiguousarray(faces, dtype=np.int64)
-    Q = np.ascontiguousarray(queries, dtype=np.float64)
-    if len(Q) == 0:
+    if len(queries) == 0:
         return np.zeros(0)
-    # Queries in Morton order: the tree walks of neighbouring queries share cache lines
-    # (2.8x faster on 200k sample points against a 100k-face scan; each query's number is
-    # computed on its own, so the values are bit-identical to the unordered call).
-    order = morton_order(Q)
-    out = np.zeros(len(Q))
-    out[order] = igl.fast_winding_number(V, F, np.ascontiguousarray(Q[order]))
-    return out
+    return WindingTree(vertices, faces)(queries)
 
 
 def inside_labels(
@@ -59,6 +75,7 @@ def inside_labels(
     queries: np.ndarray,
     threshold: float = WINDING_THRESHOLD,
     sign: float | None = None,
+    tree: WindingTree | None = None,
 ) -> tuple[np.ndarray, np.ndarray, float]:
     """Inside test by winding number.
 
@@ -67,11 +84,12 @@ def inside_labels(
         queries: (Q, 3) points.
         threshold: inside where ``sign * w > threshold``.
         sign: orientation sign; ``None`` detects it with :func:`orientation_sign`.
+        tree: the mesh's :class:`WindingTree` when the caller queries it again (else built here).
 
     Returns:
         (inside (Q,) bool, orientation-corrected winding numbers (Q,), sign used).
     """
     if sign is None:
         sign = orientation_sign(vertices, faces)
-    w = sign * winding_numbers(vertices, faces, queries)
+    w = sign * (tree(queries) if tree is not None else winding_numbers(vertices, faces, queries))
     return w > threshold, w, sign

@@ -63,7 +63,7 @@ class SceneData:
 
     def __init__(self, scan: Scan, caster: MeshRaycaster | None = None) -> None:
         self.scan = scan
-        self.caster = caster or MeshRaycaster(scan.vertices, scan.faces)
+        self.caster = caster or MeshRaycaster.shared(scan.vertices, scan.faces)
         self.lo = scan.vertices.min(0)
         self.hi = scan.vertices.max(0)
         self.vertex_normals = welded_vertex_normals(scan.vertices, scan.faces)

@@ -108,11 +108,13 @@ class Config(StageConfig):
         "across; a mouth left open is longer)",
     )
     face_budget: int = Field(
-        300_000,
+        2_000_000,
         ge=1_000,
         le=100_000_000,
         description="above it, render / landmarks / the fit use a copy decimated to this many "
-        "faces; sample uses the full-resolution cleaned scan",
+        "faces; sample uses the full-resolution cleaned scan. The collapse costs more CPU than "
+        "it saves below ~2M faces (a 1M-face scan: 41.5 s a scan with a 300k copy, 34.7 s "
+        "without; benchmarks/RESULTS.md), so the default only decimates the largest scans",
     )
 
 

@@ -495,7 +495,7 @@ def run(
             "check the scan's up/forward axes and unit in the manifest (or let render probe them), "
             "and that the scan is a head with the face visible",
         )
-    caster = MeshRaycaster(scan.vertices, scan.faces)
+    caster = MeshRaycaster.shared(scan.vertices, scan.faces)
     choice = find_unit(scan, caster, rend, pts2d, has_det, cfg)
     to_units = 1.0 / choice.m_per_unit
     depth = rend.depth.astype(np.float64)  # scan units

@@ -64,7 +64,7 @@ from headprep.config_base import StageConfig
 from headprep.errors import ContractError, StageError
 from headprep.geometry.frames import apply, flame_to_train
 from headprep.geometry.mesh_sampling import bary_points, face_areas_normals, sample_area, vertex_normals
-from headprep.geometry.winding import inside_labels, winding_numbers
+from headprep.geometry.winding import WindingTree, inside_labels
 from headprep.imaging.ortho import render_yaw_views, yaw_rotation
 from headprep.scan.load import Scan
 from headprep.stages.fit_check import fitted_vertices
@@ -309,7 +309,8 @@ def run(
     occ = np.concatenate([near, uniform]).astype(np.float32)
     grid = box_grid(occ)
     occ = from_grid(to_grid(occ, grid), grid)
-    inside, w, sign = inside_labels(V, F, occ.astype(np.float64), threshold=cfg.inside_threshold)
+    tree = WindingTree(V, F)  # once: the labels and the QA slice query the same mesh
+    inside, w, sign = inside_labels(V, F, occ.astype(np.float64), threshold=cfg.inside_threshold, tree=tree)
 
     # 3. surface points: face normals (outward) and texture colour at the point's UV
     fid, bary = sample_area(V, F, cfg.n_surface, rng, areas=areas)
@@ -342,7 +343,7 @@ def run(
     ys = np.linspace(1.0, -1.0, q)
     Y, Z = np.meshgrid(ys, zs, indexing="ij")
     plane = np.stack([np.full(Y.size, J0[0]), Y.ravel(), Z.ravel()], axis=1)
-    qa_slice = (sign * winding_numbers(V, F, plane)).reshape(q, q)
+    qa_slice = (sign * tree(plane)).reshape(q, q)
 
     LOG.debug(
         "sample %s: %d occupancy points (%.1f%% inside), %d surface points, %d views",
