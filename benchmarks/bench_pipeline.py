@@ -18,8 +18,9 @@ skin-targets), the primitive floor of the same work, and the 1 -> 2 worker scali
    of a worker (imports, FLAME stand-in build, dlib model load, GL context).
    ``overhead = pipeline s/scan (1 worker) / floor s/scan - 1``.
 3. **Scaling**: speed-up of 2 workers over 1 per data size.
-4. **Scan size** (``--faces N [N ...]``, ``--face-scans K``): K demo scans midpoint-subdivided
-   (texture UVs interpolated) to about N faces each, one ``headprep run`` per size with one
+4. **Scan size** (``--faces N [N ...]``, ``--face-scans K``): K demo scans refined without
+   T-junctions (``benchmarks/dense_mesh.py``: whole midpoint rounds, then edge bisections;
+   texture UVs interpolated) to about N faces each, one ``headprep run`` per size with one
    worker: stage seconds per scan (the run summary's per-scan seconds, the first scan left
    out: it pays the worker's warm-up), the
    ratio of the largest to the smallest size, cache MB per scan per stage, and the wall time
@@ -106,11 +107,12 @@ def subset_manifest(root: Path, n: int) -> Path:
 
 
 def ensure_dense(work: Path, demo: Path, n_faces: int, k: int, seed: int) -> Path:
-    """``k`` demo scans subdivided to about ``n_faces`` faces, textured, with a manifest."""
+    """``k`` demo scans refined to about ``n_faces`` faces (no T-junctions), textured, with a manifest."""
     import numpy as np
     import trimesh
+    from dense_mesh import refine_to  # benchmarks/ (this script's folder) is on sys.path
 
-    root = work / f"dense-{n_faces}-k{k}"
+    root = work / f"conforming-{n_faces}-k{k}"  # (older "dense-*" folders had T-junctions)
     if (root / "manifest.csv").is_file():
         return root
     lines = (demo / "manifest.csv").read_text().splitlines()
@@ -122,15 +124,7 @@ def ensure_dense(work: Path, demo: Path, n_faces: int, k: int, seed: int) -> Pat
         row = dict(zip(cols, line.split(",")))
         mesh = trimesh.load(demo / row["mesh"], process=False, force="mesh")
         v, f = np.asarray(mesh.vertices), np.asarray(mesh.faces)
-        uv = np.asarray(mesh.visual.uv)
-        while 4 * len(f) <= n_faces:
-            v, f, attr = trimesh.remesh.subdivide(v, f, vertex_attributes={"uv": uv})
-            uv = attr["uv"]
-        while len(f) < 0.98 * n_faces:
-            m = int(min(len(f), max(1, (n_faces - len(f)) / 3)))
-            idx = rng.choice(len(f), size=m, replace=False)
-            v, f, attr = trimesh.remesh.subdivide(v, f, face_index=idx, vertex_attributes={"uv": uv})
-            uv = attr["uv"]
+        v, f, uv = refine_to(v, f, np.asarray(mesh.visual.uv), n_faces, rng)
         sid = row["scan_id"]
         folder = root / "scans" / sid
         folder.mkdir(parents=True, exist_ok=True)
