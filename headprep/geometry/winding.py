@@ -19,6 +19,13 @@ import numpy as np
 from headprep.geometry.closest import morton_order
 
 WINDING_THRESHOLD = 0.5  # inside where the (orientation-corrected) winding number exceeds this
+# Labels by a cheaper tree walk, re-evaluated where they are close to the threshold
+# (:meth:`WindingTree.for_labels`): libigl's far-field criterion at 1.5 instead of its default
+# 2.0 is ~1.8x faster and moved no winding number by more than 0.021 on 11 scans (14k-100k
+# faces, 200k points each: benchmarks/RESULTS.md), 12x less than the band.
+FAST_ACCURACY = 1.5
+DEFAULT_ACCURACY = 2.0  # libigl's default: what ``igl.fast_winding_number`` uses
+LABEL_BAND = 0.25  # re-evaluated at the default where | |w| - threshold | < this
 
 
 def orientation_sign(vertices: np.ndarray, faces: np.ndarray) -> float:
@@ -48,8 +55,9 @@ class WindingTree:
             np.ascontiguousarray(vertices, dtype=np.float64), np.ascontiguousarray(faces, dtype=np.int64)
         )
 
-    def __call__(self, queries: np.ndarray) -> np.ndarray:
-        """(Q,) fast generalised winding numbers of ``queries`` (float64)."""
+    def __call__(self, queries: np.ndarray, accuracy: float = DEFAULT_ACCURACY) -> np.ndarray:
+        """(Q,) fast generalised winding numbers of ``queries`` (float64); ``accuracy`` is
+        libigl's far-field criterion (larger: more exact evaluations)."""
         Q = np.ascontiguousarray(queries, dtype=np.float64)
         if len(Q) == 0:
             return np.zeros(0)
@@ -58,8 +66,19 @@ class WindingTree:
         # computed on its own, so the values are bit-identical to the unordered call).
         order = morton_order(Q)
         out = np.zeros(len(Q))
-        out[order] = self._bvh.winding_number(np.ascontiguousarray(Q[order]))
+        out[order] = self._bvh.winding_number(np.ascontiguousarray(Q[order]), float(accuracy))
         return out
+
+    def for_labels(self, queries: np.ndarray, threshold: float = WINDING_THRESHOLD) -> np.ndarray:
+        """Winding numbers whose labels (``|w| > threshold`` on either orientation) are those
+        of the default evaluation: a walk at ``FAST_ACCURACY``, then the default one where
+        ``| |w| - threshold | < LABEL_BAND``. Elsewhere a number may differ from the
+        default's by the cheaper walk's error (<= 0.021 measured; module constants)."""
+        w = self(queries, FAST_ACCURACY)
+        near = np.flatnonzero(np.abs(np.abs(w) - threshold) < LABEL_BAND)
+        if len(near):
+            w[near] = self(np.asarray(queries)[near])
+        return w
 
 
 def winding_numbers(vertices: np.ndarray, faces: np.ndarray, queries: np.ndarray) -> np.ndarray:
@@ -87,9 +106,12 @@ def inside_labels(
         tree: the mesh's :class:`WindingTree` when the caller queries it again (else built here).
 
     Returns:
-        (inside (Q,) bool, orientation-corrected winding numbers (Q,), sign used).
+        (inside (Q,) bool, orientation-corrected winding numbers (Q,), sign used). The labels
+        are those of libigl's default evaluation; the numbers come from
+        :meth:`WindingTree.for_labels`.
     """
     if sign is None:
         sign = orientation_sign(vertices, faces)
-    w = sign * (tree(queries) if tree is not None else winding_numbers(vertices, faces, queries))
+    tree = tree if tree is not None else WindingTree(vertices, faces)
+    w = sign * tree.for_labels(queries, threshold)
     return w > threshold, w, sign

@@ -15,8 +15,10 @@ parameters (``6 transl`` included).
    Face region: ``"z_half"`` (GANHead: training-frame z > z_max / 2) or ``"flame_face"``
    (the nearest fitted-FLAME vertex is in the ``face`` mask); with area sampling a face
    takes the region of most of its corners.
-   Labels: ``igl.fast_winding_number`` > 0.5 (orientation-corrected; see
-   :mod:`headprep.geometry.winding`), not ray parity: raw scans are not watertight.
+   Labels: libigl's fast winding number > 0.5 (orientation-corrected; see
+   :mod:`headprep.geometry.winding`), not ray parity: raw scans are not watertight. The
+   labels are those of libigl's default evaluation; a cheaper tree walk gives the numbers
+   away from 0.5 (``WindingTree.for_labels``: within 0.021 of the default's, measured).
 2. **Surface**: ``n_surface`` area-uniform points with the unit **face normal of the sampled
    triangle** (as pytorch3d's ``sample_points_from_meshes``) and the unlit colour at the
    point (``Scan.colors_at``: the texture sampled bilinearly at the point's UV; vertex
@@ -72,7 +74,7 @@ from headprep.stages.output_io import ImageStack, StageOutput
 from headprep.stages.sample_qa import qa_sample_image
 
 LOG = logging.getLogger("headprep")
-STAGE_VERSION = 2  # 2: occupancy points on a 16-bit grid, compact storage
+STAGE_VERSION = 3  # 2: occupancy points on a 16-bit grid, compact storage; 3: banded winding numbers
 FRAME = "training (FLAME6: 6 x FLAME metres, template z-range centred)"
 MAX_POINTS = 10_000_000  # upper bound of every point count below (memory: ~40 bytes a point)
 
@@ -343,7 +345,7 @@ def run(
     ys = np.linspace(1.0, -1.0, q)
     Y, Z = np.meshgrid(ys, zs, indexing="ij")
     plane = np.stack([np.full(Y.size, J0[0]), Y.ravel(), Z.ravel()], axis=1)
-    qa_slice = (sign * tree(plane)).reshape(q, q)
+    qa_slice = (sign * tree.for_labels(plane)).reshape(q, q)
 
     LOG.debug(
         "sample %s: %d occupancy points (%.1f%% inside), %d surface points, %d views",

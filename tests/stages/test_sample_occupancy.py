@@ -70,3 +70,30 @@ def test_sample_orientation_sign_corrects_inverted_meshes(case, small_sample):
     a, _, _ = inside_labels(V, F, pts)
     b, w, sign = inside_labels(V, flipped, pts)
     assert sign == -1.0 and np.array_equal(a, b) and w.max() > 0.5
+
+
+def test_banded_winding_labels_equal_the_default_evaluation(demo_data):
+    """for_labels: the cheap walk plus the default one near 0.5 gives the default's labels
+    exactly, and numbers within the measured error of the cheap walk elsewhere (a demo
+    scan: open at the neck, holes, hair shell, mouth interior)."""
+    from headprep.geometry.winding import LABEL_BAND, WindingTree
+    from headprep.scan.load import read_scan
+
+    path = sorted((demo_data / "scans").glob("*/*.obj"))[0]
+    scan = read_scan(path, scan_id=path.stem, unit="mm")
+    V, F = scan.vertices, scan.faces
+    rng = np.random.default_rng(0)
+    lo, hi = V.min(0), V.max(0)
+    c, h = 0.5 * (lo + hi), 0.75 * float((hi - lo).max())
+    near = V[rng.integers(0, len(V), 20000)] + rng.normal(scale=0.01 * h, size=(20000, 3))
+    Q = np.concatenate([rng.uniform(c - h, c + h, (20000, 3)), near])
+    tree = WindingTree(V, F)
+    ref, fast = tree(Q), tree.for_labels(Q)
+    assert np.array_equal(ref > 0.5, fast > 0.5)
+    band = np.abs(np.abs(fast) - 0.5) < LABEL_BAND
+    assert band.any() and np.array_equal(fast[band], ref[band])  # re-evaluated: the default's numbers
+    np.testing.assert_allclose(fast, ref, rtol=0, atol=0.05)  # the cheap walk: <= 0.021 measured
+    # the inward-facing copy: same labels under the orientation sign
+    Fi = F[:, ::-1].copy()
+    ti = WindingTree(V, Fi)
+    assert np.array_equal(ti(Q) < -0.5, ti.for_labels(Q) < -0.5)
