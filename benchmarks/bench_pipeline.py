@@ -34,7 +34,8 @@ Demo data are built once per invocation for the largest size (not timed); smalle
 use the first N scans of it.
 
 Run: ``.venv/bin/python benchmarks/bench_pipeline.py --scans 8 32 --workers 1 2
-[--floor-scans 3] [--faces 100000 1000000] [--work DIR] [--json OUT.json]``; tables from
+[--floor-scans 3] [--faces 100000 1000000] [--set clean.face_budget=300000] [--work DIR]
+[--json OUT.json]``; tables from
 saved results (several runs merged): ``.venv/bin/python benchmarks/bench_pipeline.py --report A.json B.json``.
 """
 
@@ -58,6 +59,7 @@ from headprep.stages import STAGE_ORDER  # noqa: E402  (importlib only: no start
 ROOT = Path(__file__).resolve().parents[1]
 PY = ROOT / ".venv" / "bin" / "python"
 CLI = ROOT / ".venv" / "bin" / "headprep"
+SETS: list[str] = []  # --set KEY=VALUE overrides for every headprep run
 CONFIG = ROOT / "pipelines" / "demo.toml"
 STAGES = STAGE_ORDER
 MiB = 1024 * 1024
@@ -218,7 +220,7 @@ def run_cli(manifest: Path, cache: Path, n: int, workers: int, log: Path, config
     cmd = [
         str(CLI), "run", "--manifest", str(manifest), "--cache", str(cache), "--config", str(config),
         "--until", "skin-targets", "--workers", str(workers),
-    ]  # fmt: skip
+    ] + [a for kv in SETS for a in ("--set", kv)]  # fmt: skip
     load0, up0 = os.getloadavg(), uptime()
     with open(log, "w") as fh:
         t0 = time.perf_counter()
@@ -549,10 +551,13 @@ def main() -> None:
     ap.add_argument("--report", type=Path, nargs="+", default=None, help="print tables of saved results")
     ap.add_argument("--faces", type=int, nargs="*", default=[], help="part 4: scan sizes (faces)")
     ap.add_argument("--face-scans", type=int, default=3, help="part 4: scans per size (the first warms up)")
+    ap.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+                    help="config override passed to every 'headprep run' (repeatable)")  # fmt: skip
     ap.add_argument("--project-scans", type=int, default=2310)
     ap.add_argument("--project-faces", type=int, default=300_000)
     ap.add_argument("--project-cores", type=int, default=16)
     args = ap.parse_args()
+    SETS[:] = args.sets
     if args.report:
         report([json.loads(p.read_text()) for p in args.report])
         return
