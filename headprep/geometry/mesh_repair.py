@@ -13,30 +13,58 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+_MIX = (np.uint64(0x9E3779B97F4A7C15), np.uint64(0xBF58476D1CE4E5B9), np.uint64(0x94D049BB133111EB))
+
+
+def row_hash(bits: np.ndarray) -> np.ndarray:
+    """(N,) uint64 hash of each row of an (N, K) 64-bit integer array (splitmix64 per column,
+    combined): equal rows hash equal; unequal rows collide with probability ~2^-64."""
+    u = np.ascontiguousarray(bits).view(np.uint64)
+    h = np.zeros(len(u), dtype=np.uint64)
+    with np.errstate(over="ignore"):
+        for j in range(u.shape[1]):
+            x = u[:, j] + _MIX[0] * np.uint64(j + 1)
+            x = (x ^ (x >> np.uint64(30))) * _MIX[1]
+            x = (x ^ (x >> np.uint64(27))) * _MIX[2]
+            x ^= x >> np.uint64(31)
+            h = (h ^ x) * _MIX[0] + np.uint64(j)
+    return h
+
 
 def unique_rows(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(index of the first row of each distinct row, (N,) inverse) of a 2-D array, rows equal
+    """(index of the first row of each distinct row, in input order; (N,) inverse: the number
+    of each row's distinct row, numbered by first appearance) of a 2-D array, rows equal
     when bit-equal. ``np.unique(axis=0)`` sorts structured rows (seconds on a million rows);
-    this sorts the columns' bits with ``lexsort`` (about 20x faster)."""
+    this sorts one 64-bit hash per row and checks that rows of equal hash are equal (a
+    collision, never seen, falls back to a ``lexsort`` of the columns' bits)."""
     a = np.ascontiguousarray(a)
-    if a.dtype.itemsize == 8:
-        bits = a.view(np.int64)
-    else:
-        bits = a.astype(np.int64)
+    bits = a.view(np.int64) if a.dtype.itemsize == 8 else a.astype(np.int64)
     n = len(bits)
     if n == 0:
         return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
-    order = np.lexsort(bits.T[::-1])
+    key = row_hash(bits)
+    order = np.argsort(key, kind="stable")
     srt = bits[order]
+    same = key[order][1:] == key[order][:-1]
+    if (same & (srt[1:] != srt[:-1]).any(axis=1)).any():  # equal hashes, different rows
+        order = np.lexsort(bits.T[::-1])
+        srt = bits[order]
+        same = (srt[1:] == srt[:-1]).all(axis=1)
+    return _number_groups(order, same, n)
+
+
+def _number_groups(order: np.ndarray, same: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """unique_rows' output from a sort ``order`` whose equal rows are adjacent (``same``: row
+    k+1 of the sorted rows equals row k) and stable (a group's first member comes first)."""
     new = np.ones(n, dtype=bool)
-    new[1:] = (srt[1:] != srt[:-1]).any(axis=1)
-    group = np.cumsum(new) - 1
+    new[1:] = ~same
     inverse = np.zeros(n, dtype=np.int64)
-    inverse[order] = group
-    first = order[new]
-    # number the distinct rows by first appearance (deterministic, input order)
-    rank = np.argsort(np.argsort(first, kind="stable"), kind="stable")
-    return np.sort(first), rank[inverse]
+    inverse[order] = np.cumsum(new) - 1  # group number in sorted order
+    first = order[new]  # each group's first row (stable sorts keep input order within a group)
+    is_first = np.zeros(n, dtype=bool)
+    is_first[first] = True
+    rank = np.cumsum(is_first) - 1  # groups renumbered by first appearance
+    return np.flatnonzero(is_first), rank[first][inverse]
 
 
 def face_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:

@@ -179,3 +179,19 @@ def test_unique_rows_matches_numpy():
     first, inv = mr.unique_rows(a)
     assert np.array_equal(a[first][inv], a)
     assert len(first) == len(np.unique(a, axis=0)) and (np.diff(first) > 0).all()
+
+
+def test_unique_rows_is_exact_under_hash_collisions(monkeypatch):
+    """A hash that collides everywhere: the lexsort fallback gives the same answer."""
+    rng = np.random.default_rng(1)
+    a = rng.integers(0, 5, size=(2000, 3)).astype(np.float64)
+    a[:, 2] = rng.random(2000) < 0.5
+    want = mr.unique_rows(a)
+    monkeypatch.setattr(mr, "row_hash", lambda bits: np.zeros(len(bits), dtype=np.uint64))
+    got = mr.unique_rows(a)
+    assert np.array_equal(want[0], got[0]) and np.array_equal(want[1], got[1])
+    assert np.array_equal(a[got[0]][got[1]], a)
+    # first appearance order: row 0 is distinct row 0, and the firsts increase
+    assert got[1][0] == 0 and (np.diff(got[0]) > 0).all()
+    _, ref_inv = np.unique(a, axis=0, return_inverse=True)
+    assert len(np.unique(ref_inv)) == len(got[0])
