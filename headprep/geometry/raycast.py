@@ -50,6 +50,11 @@ class MeshRaycaster:
         cls._last = (vertices, faces, caster) if frozen else None
         return caster
 
+    @classmethod
+    def clear_shared(cls) -> None:
+        """Drop the caster :meth:`shared` keeps (the runner does at the end of a scan's chain)."""
+        cls._last = None
+
     def __init__(self, vertices: np.ndarray, faces: np.ndarray) -> None:
         from embreex import rtcore_scene
         from embreex.mesh_construction import TriangleMesh

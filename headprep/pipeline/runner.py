@@ -23,6 +23,7 @@ import numpy as np
 from headprep.artifacts import write_json
 from headprep.cache import META, Cache, load_output, stage_key
 from headprep.errors import CacheError, HeadprepError
+from headprep.geometry.raycast import MeshRaycaster
 from headprep.pipeline.config import PipelineConfig
 from headprep.pipeline.executors import Died
 from headprep.pipeline.fit_import import imported_key, require_imported
@@ -208,12 +209,15 @@ def execute_chain(task: ChainTask) -> list[TaskResult]:
         return loaded[kind]
 
     results = []
-    for stage in task.stages:
-        res = _execute_stage(stage, task.row, cfg, cache, root, task.force, scan_once)
-        res.warnings = [bad.warning() for bad in cache.take_corrupt()] + res.warnings
-        results.append(res)
-        if res.status == "failed":
-            break
+    try:
+        for stage in task.stages:
+            res = _execute_stage(stage, task.row, cfg, cache, root, task.force, scan_once)
+            res.warnings = [bad.warning() for bad in cache.take_corrupt()] + res.warnings
+            results.append(res)
+            if res.status == "failed":
+                break
+    finally:
+        MeshRaycaster.clear_shared()  # the chain's BVH (render + landmarks) goes with its scan
     return results
 
 
