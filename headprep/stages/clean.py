@@ -113,7 +113,7 @@ class Config(StageConfig):
         le=100_000_000,
         description="above it, render / landmarks / the fit use a copy decimated to this many "
         "faces; sample uses the full-resolution cleaned scan. The collapse costs more CPU than "
-        "it saves below ~2M faces (a 1M-face scan: 41.5 s a scan with a 300k copy, 34.7 s "
+        "it saves below ~2M faces (a 1M-face scan: 33.6 s a scan with a 300k copy, 21.3 s "
         "without; benchmarks/RESULTS.md), so the default only decimates the largest scans",
     )
 
