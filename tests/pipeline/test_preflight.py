@@ -7,12 +7,15 @@ import sys
 import time
 from pathlib import Path
 
-import fs_faults
 import pytest
 import trimesh
 from typer.testing import CliRunner
 
 from headprep.cli import app
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "core"))  # fs_faults, also when run alone
+import fs_faults  # noqa: E402
+
 from headprep.errors import HeadprepError
 from headprep.pipeline import preflight as pf
 from headprep.pipeline.config import load_config
