@@ -275,7 +275,7 @@ class Problem:
         r = self.residuals(verts)
         w = self.row_w * np.where(self.robust, gm_irls(r, self.w.knee), 1.0)
         sw = np.sqrt(w)
-        G = (sp.diags(sw) @ self.A_used) @ Jv.reshape(3 * len(self.used), -1)  # (R, P)
+        G = (sp.diags(sw) @ self.A_used) @ Jv.reshape(3 * len(self.used), len(active))  # (R, P)
         H = G.T @ G
         g = G.T @ (sw * r)
         pw = self.prior_w[active]
