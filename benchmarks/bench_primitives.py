@@ -6,7 +6,7 @@
 2. The OBJ precheck (``headprep.scan.load``): the line-by-line check against the
    vectorised pass, and the whole ``read_scan``.
 
-Scans: the second of 3 demo scans subdivided to ``--faces`` (default 100k and 1M) as
+Scans: the second of 3 demo scans refined to ``--faces`` (default 100k and 1M) as
 ``bench_pipeline.py`` makes them (built into ``--work`` when missing). Both precheck
 figures include reading the file. Figures are the median of
 ``--repeat`` runs of CPU time, the process pinned to one CPU.
@@ -60,9 +60,7 @@ def main() -> None:
     print(f"{'faces':>9} {'winding: input order':>21} {'Morton':>7} {'equal':>6} "
           f"{'precheck: lines':>16} {'vectorised':>10} {'read_scan':>10}")  # fmt: skip
     for n in args.faces:
-        root = args.work / f"dense-{n}-k3"  # bench_pipeline's: reused when there
-        if not (root / "manifest.csv").is_file():
-            bp.ensure_dense(args.work, bp.ensure_demo(args.work, 3, 0), n, 3, 0)
+        root = bp.ensure_dense(args.work, bp.ensure_demo(args.work, 3, 0), n, 3, 0)  # reused when there
         path = sorted((root / "scans").glob("*/*.obj"))[1]
         scan = load.read_scan(path, scan_id="bench", unit="mm", up="+y", forward="+z")
         V = np.ascontiguousarray(scan.vertices, dtype=np.float64)

@@ -44,8 +44,8 @@ def unique_rows(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
     key = row_hash(bits)
     order = np.argsort(key, kind="stable")
-    srt = bits[order]
-    same = key[order][1:] == key[order][:-1]
+    srt, ks = bits[order], key[order]
+    same = ks[1:] == ks[:-1]
     if (same & (srt[1:] != srt[:-1]).any(axis=1)).any():  # equal hashes, different rows
         order = np.lexsort(bits.T[::-1])
         srt = bits[order]

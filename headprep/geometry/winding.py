@@ -83,8 +83,6 @@ class WindingTree:
 
 def winding_numbers(vertices: np.ndarray, faces: np.ndarray, queries: np.ndarray) -> np.ndarray:
     """(Q,) fast generalised winding numbers of ``queries`` w.r.t. the mesh (float64)."""
-    if len(queries) == 0:
-        return np.zeros(0)
     return WindingTree(vertices, faces)(queries)
 
 
