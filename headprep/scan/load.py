@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from headprep.errors import ContractError, InputError
+from headprep.scan.obj_fast import load_simple_obj
 from headprep.scan.units import DECLARABLE
 from headprep.scan.units import UNIT_TO_M as _UNIT_TO_M
 
@@ -205,14 +206,16 @@ def read_scan(
     suffix = path.suffix.lower()
     if suffix not in MESH_SUFFIXES:
         raise _err("E108", sid, path, f"unsupported mesh format {suffix!r}", "convert to OBJ/PLY")
-    if suffix == ".obj":
-        _precheck_obj(path, sid)
     inputs = scan_inputs(path, texture_path, allowed_root, scan_id=sid)
     resolver = _Resolver(path, inputs.root, allow=inputs.paths)
+    # The usual scanner layout goes through the vectorised reader, which gives trimesh's
+    # exact result (headprep.scan.obj_fast); anything else through trimesh.
+    loaded = _read_obj(path, sid, resolver) if suffix == ".obj" else None
     try:
         # No maintain_order: with it trimesh keeps one UV per OBJ vertex (wrong at UV seams)
         # or drops the UVs entirely when some vertices are unreferenced.
-        loaded = trimesh.load(path, process=False, resolver=resolver)
+        if loaded is None:
+            loaded = trimesh.load(path, process=False, resolver=resolver)
     except Exception as exc:  # trimesh raises many types on garbage
         raise _err("E103", sid, path, f"mesh file unreadable: {type(exc).__name__}: {exc}", hint) from exc
     if isinstance(loaded, trimesh.Scene):
@@ -299,19 +302,33 @@ _CHUNK = 1 << 23  # bytes of face indices parsed at a time (bounds the temporari
 _INDEX = re.compile(rb"-?[0-9]+")  # a face token's vertex index
 
 
-def _precheck_obj(path: Path, sid: str) -> None:
-    """Catch binary garbage and truncated OBJs that trimesh would half-accept.
+def _read_obj(path: Path, sid: str, resolver):
+    """The mesh from the vectorised reader, or None where the file needs trimesh, after
+    :func:`_precheck_obj`. Where the reader read the file, its parse has checked the face
+    references (the precheck's own pass over the bytes is then skipped)."""
+    data = path.read_bytes()
+    if b"\x00" in data[:4096]:
+        raise _err("E103", sid, path, "not a text OBJ file (binary data)", "re-export the scan as OBJ")
+    try:
+        fast = load_simple_obj(data, resolver)
+    except Exception as exc:  # numpy / trimesh on garbage the checks let through
+        LOG.debug("scan %s: vectorised OBJ reader failed (%s); reading with trimesh", sid, exc)
+        fast = None
+    _precheck_obj(data, path, sid, refs_known=fast is not None)
+    return fast
+
+
+def _precheck_obj(data: bytes, path: Path, sid: str, *, refs_known: bool = False) -> None:
+    """Catch truncated OBJs that trimesh would half-accept.
 
     Every face must refer to vertices defined before it (1-based, or negative from the
     last), and the last vertex or face line must be whole. A vectorised pass over the
     file's bytes vouches for the usual layout (all vertices first, integer indices); it
     takes 0.05 s on a 100k-face scan where the loop over the lines took 0.34 s. Anything it
     cannot vouch for goes through the line-by-line check, which finds and names the fault.
+    ``refs_known``: the references were already checked (the vectorised reader's parse).
     """
-    data = path.read_bytes()
-    if b"\x00" in data[:4096]:
-        raise _err("E103", sid, path, "not a text OBJ file (binary data)", "re-export the scan as OBJ")
-    if not _obj_refs_ok(data):
+    if not refs_known and not _obj_refs_ok(data):
         _precheck_obj_lines(data, path, sid)
     if not _obj_last_line_ok(data):
         raise _err("E103", sid, path, "OBJ ends in a partial line (truncated)", "re-export the scan")
