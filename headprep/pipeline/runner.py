@@ -225,7 +225,7 @@ def cleaned_scan(cache: Cache, row: ScanRow, clean_key: str, raw, kind: str, mem
     """The mesh of ``kind`` ("working" or "full", :func:`headprep.stages.clean.scan_for`) the
     clean entry ``clean_key`` holds for ``raw`` (the raw scan where clean changed nothing);
     E201 when the entry is missing. ``memo`` keeps the loaded clean output between calls."""
-    from headprep.stages.clean import scan_for
+    from headprep.stages.clean import full_mesh, scan_for
 
     memo = {} if memo is None else memo
     if "clean-output" not in memo:
@@ -237,7 +237,9 @@ def cleaned_scan(cache: Cache, row: ScanRow, clean_key: str, raw, kind: str, mem
                 "run 'headprep clean' or 'headprep run'",
             )
         memo["clean-output"] = load_output(entry, get_spec("clean").output_cls)
-    return scan_for(raw, memo["clean-output"], kind)
+    if "clean-full" not in memo:  # decoded once for both kinds (and the BVH they share)
+        memo["clean-full"] = full_mesh(memo["clean-output"], raw)
+    return scan_for(raw, memo["clean-output"], kind, full=memo["clean-full"])
 
 
 def entry_qa(stage: str, entry_path: Path) -> str:

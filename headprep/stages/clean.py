@@ -29,15 +29,19 @@ cleaned scan. A scan that step 1-4 leave as it is (every count 0) is not stored 
 downstream stages get the raw scan, byte for byte what they got before this stage existed.
 The texture image is never copied (the raw scan's is used).
 
-Files: ``output.json`` (counts, components, the summary line), ``mesh.npz`` (the cleaned
-mesh, only when it changed) and ``working.npz`` (only above the budget): vertices float64
-(scan frame, scan units), faces int32, uv float64, vertex colours float64 in [0, 1].
+Files: ``output.json`` (counts, components, the summary line), the cleaned mesh only when
+it changed: ``mesh_from_raw.npz`` where it is an edit of the raw scan (every vertex a raw
+vertex, faces mostly raw faces: :mod:`headprep.stages.clean_rawdiff`, about 0.1 MB for a
+1M-face scan, decoded bit-identical), else ``mesh.npz`` (vertices float64, scan frame and
+units, faces int32, uv float64, vertex colours float64 in [0, 1]); and ``working.npz``
+(only above the budget, the same layout as ``mesh.npz``).
 
 Error codes:
     E641 two separate parts of similar size: two heads in one file (both named).
     E642 nothing left after cleaning (every face removed).
     E643 a pymeshlab filter failed.
     E644 pymeshlab is not installed.
+    E645 a cached mesh_from_raw made for other raw arrays (a stale entry).
 """
 
 from __future__ import annotations
@@ -57,10 +61,11 @@ from headprep.scan.load import Scan
 from headprep.scan.units import UNIT_TO_M
 from headprep.stages import clean_meshlab as pm
 from headprep.stages.clean_meshlab import Mesh
+from headprep.stages.clean_rawdiff import RawDiff, encode
 from headprep.stages.output_io import MeshFile, StageOutput
 
 LOG = logging.getLogger("headprep")
-STAGE_VERSION = 1
+STAGE_VERSION = 2  # 2: exact input wedge uv on unchanged faces; the mesh as an edit of the raw scan
 COUNTS = (
     "duplicate_vertices",
     "unreferenced_vertices",
@@ -134,11 +139,16 @@ class Output(StageOutput):
     """What ``clean`` did to one scan, and the meshes it made."""
 
     STAGE: ClassVar[str] = "clean"
-    VERSION: ClassVar[int] = 1
-    SIDECARS: ClassVar[dict] = {"mesh": MeshFile(Mesh), "working": MeshFile(Mesh)}
+    VERSION: ClassVar[int] = 2
+    READS: ClassVar[tuple[int, ...]] = (1,)  # 1: no mesh_from_raw (the same files otherwise)
+    SIDECARS: ClassVar[dict] = {
+        "mesh": MeshFile(Mesh),
+        "mesh_from_raw": MeshFile(RawDiff),
+        "working": MeshFile(Mesh),
+    }
 
     scan_id: str
-    changed: bool  # the full-resolution mesh differs from the raw scan (mesh is stored)
+    changed: bool  # the full-resolution mesh differs from the raw scan (mesh or mesh_from_raw stored)
     counts: dict  # COUNTS -> int
     n_vertices_in: int  # of the raw scan
     n_faces_in: int
@@ -147,15 +157,19 @@ class Output(StageOutput):
     components: tuple = ()  # kept components (largest first, at most 10): Component.describe()
     size_unit: str = ""  # unit max_hole_m was converted with, and where it came from
     size_unit_source: str = ""
-    mesh: Mesh | None = None  # the cleaned mesh when changed
+    mesh: Mesh | None = None  # the cleaned mesh when changed and not an edit of the raw scan
+    mesh_from_raw: RawDiff | None = None  # the cleaned mesh as an edit of the raw scan (full_mesh)
     working: Mesh | None = None  # the decimated working copy above the budget
     warnings: tuple[str, ...] = ()
 
     def check(self) -> None:
         if set(self.counts) != set(COUNTS) or any(int(v) < 0 for v in self.counts.values()):
             raise ContractError(f"clean.Output.counts of scan {self.scan_id!r}: expected {COUNTS}")
-        if self.changed != (self.mesh is not None):
-            raise ContractError(f"clean.Output of scan {self.scan_id!r}: mesh stored iff changed")
+        stored = (self.mesh is not None) + (self.mesh_from_raw is not None)
+        if stored > 1 or self.changed != (stored == 1):
+            raise ContractError(
+                f"clean.Output of scan {self.scan_id!r}: one of mesh / mesh_from_raw stored iff changed"
+            )
 
     @property
     def qa_line(self) -> str:
@@ -176,15 +190,34 @@ class Output(StageOutput):
 
     def encode(self, arrays: dict, meta: dict) -> None:
         """output.json also says which meshes are stored and the summary line."""
-        meta.update(mesh=self.mesh is not None, working=self.working is not None, qa_line=self.qa_line)
+        meta.update(
+            mesh=self.mesh is not None,
+            mesh_from_raw=self.mesh_from_raw is not None,
+            working=self.working is not None,
+            qa_line=self.qa_line,
+        )
 
 
-def scan_for(raw: Scan, out: Output | None, kind: str) -> Scan:
+_UNSET = object()
+
+
+def full_mesh(out: Output, raw: Scan) -> Mesh | None:
+    """The cleaned full-resolution mesh of ``raw`` (None: clean left the scan as it is)."""
+    if out.mesh is not None:
+        return out.mesh
+    return out.mesh_from_raw.decode(raw) if out.mesh_from_raw is not None else None
+
+
+def scan_for(raw: Scan, out: Output | None, kind: str, full=_UNSET) -> Scan:
     """The scan a stage sees: ``kind`` "working" (render, landmarks, fit-flame), "full"
-    (sample, skin-targets) or "raw" (this stage); the raw scan where clean left it as it is."""
+    (sample, skin-targets) or "raw" (this stage); the raw scan where clean left it as it is.
+    ``full``: :func:`full_mesh` of (out, raw), where the caller has it already."""
     if out is None or kind == "raw":
         return raw
-    mesh = out.working if kind == "working" and out.working is not None else out.mesh
+    if kind == "working" and out.working is not None:
+        mesh = out.working
+    else:
+        mesh = full_mesh(out, raw) if full is _UNSET else full
     if mesh is None:
         return raw
     return dataclasses.replace(
@@ -228,6 +261,8 @@ def run(
     m = pm.close_holes(m, cfg.max_hole_m / m_per_unit, scan.scan_id, counts)
     changed = any(counts.values())
     full = m.to_scan_mesh(scan) if changed else None
+    # stored as an edit of the raw scan where it is one (bit-identical when decoded)
+    diff = encode(full, scan, np.rint(m.fid).astype(np.int64) - 1) if changed else None
     n_faces = len(m.faces)
     working = pm.decimate(m, cfg.face_budget, scan) if n_faces > cfg.face_budget else None
     LOG.debug("clean %s: %s", scan.scan_id, counts)
@@ -239,7 +274,8 @@ def run(
         components=tuple(c.describe() for c in sorted(comps, key=lambda c: -c.area)[:10]),
         size_unit=unit,
         size_unit_source=unit_source,
-        mesh=full,
+        mesh=full if diff is None else None,
+        mesh_from_raw=diff,
         working=working,
         warnings=tuple(scan.warnings),
         **base,

@@ -69,8 +69,15 @@ class WorkMesh:
         return WorkMesh(self.vertices[used], remap[f], self.vid[used], self.fid[keep_face], w)
 
     def to_scan_mesh(self, scan: Scan):
-        """The Scan's form (per-vertex uv: seams split again), colours from the raw vertices."""
+        """The Scan's form (per-vertex uv: seams split again), colours from the raw vertices;
+        vertices in the order of the raw vertices they came from (so the mesh's edit of the
+        raw scan, clean_rawdiff, is mostly runs)."""
         src, faces, uv = mr.split_wedges(self.faces, self.wedge_uv if scan.uv is not None else None)
+        order = np.argsort(self.vid[src], kind="stable")
+        rank = np.zeros(len(order), dtype=np.int64)
+        rank[order] = np.arange(len(order))
+        src, faces = src[order], rank[faces]
+        uv = None if uv is None else uv[order]
         colors = None if scan.vertex_colors is None else np.asarray(scan.vertex_colors)[self.vid[src]]
         return Mesh(self.vertices[src], faces, uv, colors)
 

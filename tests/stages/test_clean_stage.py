@@ -12,6 +12,7 @@ from headprep.errors import StageError
 from headprep.geometry import mesh_repair as mr
 from headprep.scan.load import Scan
 from headprep.stages import clean
+from headprep.stages.clean_rawdiff import RawDiff
 
 
 def _sphere(radius=100.0, subdivisions=4, seam=True) -> Scan:
@@ -70,8 +71,8 @@ def test_each_repair_is_counted_and_the_result_is_closed():
     # the two balls (80 faces each), and what the fan repair leaves hanging by a vertex
     assert c["components_removed"] >= 2 and 160 <= c["component_faces_removed"] <= 163
     assert c["holes_closed"] >= 1 and c["hole_faces_added"] > 0
-    assert out.changed and out.mesh is not None
-    m = out.mesh
+    assert out.changed and out.mesh_from_raw is not None and out.mesh is None  # an edit of the raw scan
+    m = clean.full_mesh(out, scan)
     welded = trimesh.Trimesh(m.vertices, m.faces, process=False)
     welded.merge_vertices()  # the seam's copies
     edges = np.sort(welded.edges, axis=1)
@@ -145,13 +146,16 @@ def test_save_load_round_trip(tmp_path):
     scan = punch_hole(_sphere(), np.array([0.0, 0.0, 100.0]), 10.0)
     out = _run(scan, face_budget=2000)
     out.save(tmp_path)
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["mesh.npz", "output.json", "working.npz"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mesh_from_raw.npz", "output.json", "working.npz"]
     back = clean.Output.load(tmp_path)
     for f in dataclasses.fields(out):
         a, b = getattr(out, f.name), getattr(back, f.name)
-        if isinstance(a, clean.Mesh):
+        if isinstance(a, clean.Mesh | RawDiff):
             for g in dataclasses.fields(a):
                 x, y = getattr(a, g.name), getattr(b, g.name)
+                if isinstance(x, str):
+                    assert x == y, g.name
+                    continue
                 assert (x is None and y is None) or (np.array_equal(x, y) and x.dtype == y.dtype), g.name
         else:
             assert a == b, f.name
