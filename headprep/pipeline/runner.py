@@ -237,9 +237,12 @@ def cleaned_scan(cache: Cache, row: ScanRow, clean_key: str, raw, kind: str, mem
                 "run 'headprep clean' or 'headprep run'",
             )
         memo["clean-output"] = load_output(entry, get_spec("clean").output_cls)
+    out = memo["clean-output"]
+    if kind == "working" and out.working is not None:
+        return scan_for(raw, out, kind)
     if "clean-full" not in memo:  # decoded once for both kinds (and the BVH they share)
-        memo["clean-full"] = full_mesh(memo["clean-output"], raw)
-    return scan_for(raw, memo["clean-output"], kind, full=memo["clean-full"])
+        memo["clean-full"] = full_mesh(out, raw)
+    return scan_for(raw, out, kind, full=memo["clean-full"])
 
 
 def entry_qa(stage: str, entry_path: Path) -> str:

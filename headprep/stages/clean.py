@@ -31,8 +31,8 @@ The texture image is never copied (the raw scan's is used).
 
 Files: ``output.json`` (counts, components, the summary line), the cleaned mesh only when
 it changed: ``mesh_from_raw.npz`` where it is an edit of the raw scan (every vertex a raw
-vertex, faces mostly raw faces: :mod:`headprep.stages.clean_rawdiff`, about 0.1 MB for a
-1M-face scan, decoded bit-identical), else ``mesh.npz`` (vertices float64, scan frame and
+vertex, faces mostly raw faces: :mod:`headprep.stages.clean_rawdiff`, 37 kB for a 1M-face
+scan, decoded bit-identical), else ``mesh.npz`` (vertices float64, scan frame and
 units, faces int32, uv float64, vertex colours float64 in [0, 1]); and ``working.npz``
 (only above the budget, the same layout as ``mesh.npz``).
 
@@ -65,7 +65,7 @@ from headprep.stages.clean_rawdiff import RawDiff, encode
 from headprep.stages.output_io import MeshFile, StageOutput
 
 LOG = logging.getLogger("headprep")
-STAGE_VERSION = 2  # 2: exact input wedge uv on unchanged faces; the mesh as an edit of the raw scan
+STAGE_VERSION = 2  # 2: vertices in the order of their raw source; the mesh stored as an edit of the raw scan
 COUNTS = (
     "duplicate_vertices",
     "unreferenced_vertices",

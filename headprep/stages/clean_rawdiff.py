@@ -2,11 +2,12 @@
 
 A cleaned scan is its raw scan with a few faces dropped (debris, duplicates, non-manifold
 fans), a few added (hole fills) and a few vertices copied (non-manifold splits): every
-vertex of the cleaned mesh repeats a raw vertex exactly (position, uv and colour), and
-almost every face repeats a raw face through that vertex map. :class:`RawDiff` stores
+vertex of the cleaned mesh repeats a raw vertex exactly (position, colour, and uv as
+pymeshlab rounds it: to float32), and almost every face repeats a raw face through that
+vertex map. :class:`RawDiff` stores
 just that: for each vertex the raw vertex it repeats, for each face the raw face it
 repeats (or -1, with the face itself in ``extra``), and a fingerprint of the raw arrays it
-was made for. A 1M-face scan with six holes closed takes ~0.1 MB instead of ~15 MB.
+was made for. A 1M-face scan with six holes closed takes 37 kB instead of 15.4 MB.
 
 :func:`encode` builds it and decodes it again: it is used only when the decoded mesh is
 bit-identical to the cleaned mesh (else the stage stores the mesh itself), so the compact
