@@ -1,5 +1,6 @@
 """Closest points on triangles and the correspondence gates."""
 
+import igl
 import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
@@ -38,6 +39,23 @@ def test_closest_point_is_the_projection_on_a_convex_mesh():
     np.testing.assert_allclose(cl.dist, d, rtol=0, atol=TOL.f64)
     np.testing.assert_allclose(cl.bary, b, rtol=0, atol=1e-8)
     np.testing.assert_allclose(np.einsum("nk,nkd->nd", cl.bary, V[F[cl.face_id]]), c, rtol=0, atol=TOL.f64)
+
+
+def test_closest_points_in_morton_order_equal_the_input_order_query():
+    """The Morton-ordered query returns libigl's input-order answer bit for bit (each query
+    is answered on its own), on points near, on and far from the mesh, with ties."""
+    V, F = _sphere()
+    rng = np.random.default_rng(3)
+    p = np.concatenate(
+        [rng.normal(0.0, 0.12, (2000, 3)), V[:50], np.zeros((5, 3)), rng.normal(0, 2.0, (50, 3))]
+    )
+    cl = closest_on_mesh(p, V, F)
+    sq, fid, C = igl.point_mesh_squared_distance(p, V, F)
+    np.testing.assert_array_equal(cl.face_id, fid)
+    np.testing.assert_array_equal(cl.points, C)
+    np.testing.assert_array_equal(cl.dist, np.sqrt(np.maximum(sq, 0.0)))
+    one = closest_on_mesh(p[:1], V, F)
+    np.testing.assert_array_equal(one.face_id, fid[:1])
 
 
 def _regions(F, excluded=None, lips=None):
