@@ -163,13 +163,64 @@ def repair(scan: Scan, non_manifold: bool) -> tuple[WorkMesh, dict]:
 
 def close_holes(m: WorkMesh, max_rim: float, scan_id: str, counts: dict) -> WorkMesh:
     """Step 4: close the holes whose rim is at most ``max_rim`` (scan units) long; only
-    their rims' faces are selected, so a longer rim with as few edges stays open."""
+    their rims' faces are selected, so a longer rim with as few edges stays open.
+
+    pymeshlab sees only the faces near the holes (:func:`_near_holes`): a fill is made of
+    rim vertices and tested against the faces whose boxes reach the rim's box, so the fills
+    are those of the whole mesh (test), without copying a 1M-face scan into a MeshSet
+    again. Where pymeshlab returns more than the piece with fills appended, the whole mesh
+    is closed instead."""
     small = [lp for lp in mr.boundary_loops(m.vertices, m.faces) if lp.length <= max_rim]
     if not small:
         return m
     sel = np.zeros(len(m.faces), dtype=bool)
     for lp in small:
         sel[lp.faces] = True
+    near = _near_holes(m, small)
+    if near.sum() < len(m.faces):
+        piece = m.subset(near)
+        out = _close_selected(piece, sel[near], small, scan_id, counts)
+        n = len(piece.faces)
+        same = (
+            len(out.vertices) == len(piece.vertices)
+            and np.array_equal(out.vertices, piece.vertices)
+            and np.array_equal(out.faces[:n], piece.faces)
+            and (out.fid[n:] < 0.5).all()
+        )
+        if same:
+            used = np.unique(m.faces[near])  # piece vertex i is m's vertex used[i] (subset)
+            wedge = None
+            if m.wedge_uv is not None:
+                wedge = np.concatenate([m.wedge_uv, out.wedge_uv.reshape(-1, 3, 2)[n:].reshape(-1, 2)])
+            return WorkMesh(
+                m.vertices,
+                np.concatenate([m.faces, used[out.faces[n:]]]),
+                m.vid,
+                np.concatenate([m.fid, np.zeros(len(out.faces) - n)]),
+                wedge,
+            )
+    return _close_selected(m, sel, small, scan_id, counts)
+
+
+def _near_holes(m: WorkMesh, small: list) -> np.ndarray:
+    """(F,) bool: the faces whose bounding boxes meet the box of a small hole's rim faces.
+
+    A fill is made of rim vertices, so it lies in that box, and only these faces can cross
+    it (the filler's self-intersection test). They also hold every face around a rim
+    vertex (the fills' texture coordinates) and every neighbour of a rim face, so no rim
+    face lies on the piece's own border."""
+    tri = m.vertices[m.faces]
+    lo, hi = tri.min(axis=1), tri.max(axis=1)
+    near = np.zeros(len(m.faces), dtype=bool)
+    for lp in small:
+        rim = tri[lp.faces].reshape(-1, 3)
+        b_lo, b_hi = rim.min(axis=0), rim.max(axis=0)
+        near |= ((lo <= b_hi) & (hi >= b_lo)).all(axis=1)
+    return near
+
+
+def _close_selected(m: WorkMesh, sel: np.ndarray, small: list, scan_id: str, counts: dict) -> WorkMesh:
+    """pymeshlab's hole filler on the rims of ``small`` (their faces ``sel``) of ``m``."""
     ms = _meshset(m, scan_id, fid=np.where(sel, -m.fid, m.fid))  # selected: negative quality
     _apply(ms, "compute_selection_by_condition_per_face", scan_id, condselect="fq < 0")
     before = ms.current_mesh().face_number()

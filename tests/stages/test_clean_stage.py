@@ -199,3 +199,35 @@ def test_unique_rows_is_exact_under_hash_collisions(monkeypatch):
     assert got[1][0] == 0 and (np.diff(got[0]) > 0).all()
     _, ref_inv = np.unique(a, axis=0, return_inverse=True)
     assert len(np.unique(ref_inv)) == len(got[0])
+
+
+@pytest.mark.parametrize("seam", [True, False])
+def test_holes_closed_on_the_piece_near_them_equal_the_whole_mesh_closed(seam, monkeypatch):
+    """pymeshlab sees only the faces near the small holes; the result (vertices, faces and
+    their order, sources, wedge uv, counts) is the one of closing the whole mesh, bit for
+    bit. Three holes (one on the seam, one on the far side, one too long to close)."""
+    from headprep.stages import clean_meshlab as pm
+
+    scan = _sphere(subdivisions=5, seam=seam)
+    for centre, r in (([0.0, 0.0, 100.0], 8.0), ([0.0, 100.0, 0.0], 6.0), ([100.0, 0.0, 0.0], 40.0)):
+        scan = punch_hole(scan, np.array(centre), r)
+    m, _ = pm.repair(scan, True)
+    max_rim = 80.0  # the 40 mm hole's rim is ~250 mm: it stays open
+    small = [lp for lp in mr.boundary_loops(m.vertices, m.faces) if lp.length <= max_rim]
+    assert len(small) == 2
+    sel = np.zeros(len(m.faces), dtype=bool)
+    for lp in small:
+        sel[lp.faces] = True
+    seen = []
+    real = pm._close_selected
+    monkeypatch.setattr(pm, "_close_selected", lambda p, *a: seen.append(len(p.faces)) or real(p, *a))
+    c_piece, c_whole = {}, {}
+    got = pm.close_holes(m, max_rim, "ball", c_piece)
+    want = real(m, sel, small, "ball", c_whole)
+    assert seen and seen[0] < len(m.faces) // 10  # the piece near the two rims, not the whole mesh
+    assert c_piece == c_whole and c_whole["holes_closed"] == 2 and c_whole["hole_faces_added"] > 0
+    for name in ("vertices", "faces", "vid", "fid", "wedge_uv"):
+        a, b = getattr(got, name), getattr(want, name)
+        assert (a is None) == (b is None)
+        if a is not None:
+            np.testing.assert_array_equal(a, b, err_msg=name)
