@@ -168,8 +168,8 @@ def close_holes(m: WorkMesh, max_rim: float, scan_id: str, counts: dict) -> Work
     pymeshlab sees only the faces near the holes (:func:`_near_holes`): a fill is made of
     rim vertices and tested against the faces whose boxes reach the rim's box, so the fills
     are those of the whole mesh (test), without copying a 1M-face scan into a MeshSet
-    again. Where pymeshlab returns more than the piece with fills appended, the whole mesh
-    is closed instead."""
+    again. Where pymeshlab returns more than the piece with fills appended, or a fill with a
+    vertex off the small holes' rim faces, the whole mesh is closed instead."""
     small = [lp for lp in mr.boundary_loops(m.vertices, m.faces) if lp.length <= max_rim]
     if not small:
         return m
@@ -181,14 +181,15 @@ def close_holes(m: WorkMesh, max_rim: float, scan_id: str, counts: dict) -> Work
         piece = m.subset(near)
         out = _close_selected(piece, sel[near], small, scan_id, counts)
         n = len(piece.faces)
+        used = np.unique(m.faces[near])  # piece vertex i is m's vertex used[i] (subset)
         same = (
             len(out.vertices) == len(piece.vertices)
             and np.array_equal(out.vertices, piece.vertices)
             and np.array_equal(out.faces[:n], piece.faces)
             and (out.fid[n:] < 0.5).all()
+            and np.isin(used[out.faces[n:]], m.faces[sel]).all()  # fills of the small rims only
         )
         if same:
-            used = np.unique(m.faces[near])  # piece vertex i is m's vertex used[i] (subset)
             wedge = None
             if m.wedge_uv is not None:
                 wedge = np.concatenate([m.wedge_uv, out.wedge_uv.reshape(-1, 3, 2)[n:].reshape(-1, 2)])

@@ -231,3 +231,30 @@ def test_holes_closed_on_the_piece_near_them_equal_the_whole_mesh_closed(seam, m
         assert (a is None) == (b is None)
         if a is not None:
             np.testing.assert_array_equal(a, b, err_msg=name)
+
+
+def test_a_piece_fill_off_the_small_rims_falls_back_to_the_whole_mesh(monkeypatch):
+    """If pymeshlab's result on the piece held a fill with a vertex off the small holes' rim
+    faces (say a loop of the piece's own border closed), the whole mesh is closed instead."""
+    from headprep.stages import clean_meshlab as pm
+
+    m, _ = pm.repair(punch_hole(_sphere(seam=False), np.array([0.0, 0.0, 100.0]), 8.0), True)
+    real = pm._close_selected
+    calls = []
+
+    def bogus_on_the_piece(p, sel, small, sid, counts):
+        out = real(p, sel, small, sid, counts)
+        calls.append(len(p.faces))
+        if len(calls) > 1:
+            return out
+        off = np.flatnonzero(~np.isin(np.arange(len(p.vertices)), p.faces[sel]))[:3]
+        return pm.WorkMesh(out.vertices, np.concatenate([out.faces, off[None]]), out.vid,
+                           np.concatenate([out.fid, [0.0]]), out.wedge_uv)  # fmt: skip
+
+    monkeypatch.setattr(pm, "_close_selected", bogus_on_the_piece)
+    got = pm.close_holes(m, 80.0, "ball", {})
+    assert len(calls) == 2 and calls[0] < len(m.faces) and calls[1] == len(m.faces)
+    monkeypatch.setattr(pm, "_close_selected", real)
+    small = [lp for lp in mr.boundary_loops(m.vertices, m.faces) if lp.length <= 80.0]
+    sel = np.isin(np.arange(len(m.faces)), np.concatenate([lp.faces for lp in small]))
+    np.testing.assert_array_equal(got.faces, real(m, sel, small, "ball", {}).faces)
