@@ -17,7 +17,7 @@ import igl
 import numpy as np
 from scipy.spatial import cKDTree
 
-from headprep.geometry.closest import Closest, morton_order
+from headprep.geometry.closest import Closest, in_morton_order
 from headprep.geometry.mesh_sampling import vertex_normals
 
 
@@ -160,18 +160,14 @@ def triangle_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
 def closest_on_mesh(points: np.ndarray, V: np.ndarray, F: np.ndarray) -> Closest:
     """Exact closest points of ``points`` on the mesh (V, F) (libigl AABB tree).
 
-    The queries go to the tree in Morton order (:func:`~headprep.geometry.closest.morton_order`:
+    The queries go to the tree in Morton order (:func:`~headprep.geometry.closest.in_morton_order`:
     a fit's 12,000 scan samples against FLAME, 51 -> 38 ms a call on one core) and come back
     in input order; each query is answered on its own, so the result is the same bit for bit.
     """
-    P = np.ascontiguousarray(points, dtype=np.float64)
-    order = morton_order(P) if len(P) > 1 else np.arange(len(P))
-    sq, fid, C = igl.point_mesh_squared_distance(
-        np.ascontiguousarray(P[order]), np.ascontiguousarray(V), np.ascontiguousarray(F)
+    V, F = np.ascontiguousarray(V), np.ascontiguousarray(F)
+    sq, fid, C = in_morton_order(
+        lambda q: igl.point_mesh_squared_distance(q, V, F), np.ascontiguousarray(points, dtype=np.float64)
     )
-    inv = np.zeros_like(order)
-    inv[order] = np.arange(len(order))
-    sq, fid, C = np.asarray(sq)[inv], np.asarray(fid)[inv], np.asarray(C)[inv]
     tri = V[F[fid]]
     bary = igl.barycentric_coordinates(
         np.ascontiguousarray(C),

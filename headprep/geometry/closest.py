@@ -36,6 +36,18 @@ def morton_order(points: np.ndarray, bits: int = 10) -> np.ndarray:
     return np.argsort(code, kind="stable")
 
 
+def in_morton_order(query, points: np.ndarray) -> tuple[np.ndarray, ...]:
+    """``query(points)``'s arrays (one row per point), with the points sent in
+    :func:`morton_order` and the rows put back in input order. For queries that answer
+    each point on its own (libigl's closest points): the same result, cache-friendlier."""
+    if len(points) <= 1:
+        return tuple(np.asarray(a) for a in query(points))
+    order = morton_order(points)
+    inv = np.zeros_like(order)
+    inv[order] = np.arange(len(order))
+    return tuple(np.asarray(a)[inv] for a in query(np.ascontiguousarray(points[order])))
+
+
 def triangle_barycentrics(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
     """(N, 3) barycentrics of points ``p`` in triangles (a, b, c), clipped to the triangle.
 
@@ -83,13 +95,10 @@ class ClosestPointQuery:
         n = len(Q)
         if n == 0:
             return Closest(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0), np.zeros((0, 3)))
-        order = morton_order(Q)
-        sq, fid, pts = self._tree.squared_distance(self.vertices, self.faces, np.ascontiguousarray(Q[order]))
-        inv = np.zeros_like(order)
-        inv[order] = np.arange(n)
-        fid = np.asarray(fid, dtype=np.int64)[inv]
-        pts = np.asarray(pts, dtype=np.float64)[inv]
-        dist = np.sqrt(np.maximum(np.asarray(sq, dtype=np.float64)[inv], 0.0))
+        sq, fid, pts = in_morton_order(lambda q: self._tree.squared_distance(self.vertices, self.faces, q), Q)
+        fid = fid.astype(np.int64, copy=False)
+        pts = pts.astype(np.float64, copy=False)
+        dist = np.sqrt(np.maximum(sq.astype(np.float64, copy=False), 0.0))
         tri = self.vertices[self.faces[fid]]
         bary = triangle_barycentrics(pts, tri[:, 0], tri[:, 1], tri[:, 2])
         return Closest(fid, bary, dist, pts)
