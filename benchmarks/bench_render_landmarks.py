@@ -10,7 +10,8 @@ run includes the whole stage (BVH builds, normals, QA image).
 "One core": the process is pinned to one CPU (``sched_setaffinity``), with OMP / torch /
 llvmpipe / TBB threads at 1. Goal: render + landmarks <= 1.5 s per 100k-face scan.
 
-Run: ``.venv/bin/python benchmarks/bench_render_landmarks.py [--repeat 3] [--faces 100000 1000000]``.
+Run: ``.venv/bin/python benchmarks/bench_render_landmarks.py [--repeat 3] [--faces 100000 1000000]
+[--compare-face-view]`` (the last also times landmarks with the face view, alternating).
 """
 
 import os
@@ -54,20 +55,29 @@ def _clock() -> tuple[float, float]:
     return time.perf_counter(), time.process_time()
 
 
-def time_scan(scan, backend: str, repeat: int) -> tuple[list[float], str]:
-    """Median (render wall, render CPU, landmarks wall, landmarks CPU) seconds."""
-    rcfg, lcfg = render.Config(backend=backend), landmarks.Config()
+def time_scan(scan, backend: str, repeat: int, lcfgs: list) -> tuple[list[float], str]:
+    """Medians (render wall, render CPU, then landmarks wall and CPU per config in ``lcfgs``)
+    in seconds; the landmarks configs alternate within each repeat (the same render)."""
+    rcfg = render.Config(backend=backend)
     rng = np.random.default_rng(0)
     rows = []
     for i in range(repeat + 1):
         w0, c0 = _clock()
         r = render.run(rcfg, {}, scan, rng=rng)
         w1, c1 = _clock()
-        landmarks.run(lcfg, {"render": r}, scan, rng=rng)
-        w2, c2 = _clock()
+        row = [w1 - w0, c1 - c0]
+        for lcfg in lcfgs if i % 2 == 0 else lcfgs[::-1]:
+            a = _clock()
+            landmarks.run(lcfg, {"render": r}, scan, rng=rng)
+            b = _clock()
+            row.append((lcfg, b[0] - a[0], b[1] - a[1]))
         if i > 0:  # the first run is the warm-up
-            rows.append((w1 - w0, c1 - c0, w2 - w1, c2 - c1))
-    return [statistics.median(col) for col in zip(*rows)], r.backend
+            rows.append(row)
+    out = [statistics.median(r[0] for r in rows), statistics.median(r[1] for r in rows)]
+    for lcfg in lcfgs:
+        times = [next(t for t in r[2:] if t[0] is lcfg) for r in rows]
+        out += [statistics.median(t[1] for t in times), statistics.median(t[2] for t in times)]
+    return out, r.backend
 
 
 def main() -> None:
@@ -75,7 +85,15 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--faces", type=int, nargs="+", default=[100_000, 1_000_000])
     ap.add_argument("--backends", nargs="+", default=["embree", "pyrender"])
+    ap.add_argument(
+        "--compare-face-view",
+        action="store_true",
+        help="also time landmarks with the face view (landmarks.face_view = true), alternating",
+    )
     args = ap.parse_args()
+    lcfgs = [landmarks.Config()]
+    if args.compare_face_view:
+        lcfgs.append(landmarks.Config(face_view=True))
     print(pin_one_core())
     scans = [(f"synthetic {n // 1000}k", astronaut_head(n)[0]) for n in args.faces]
     if JAMES.is_file():
@@ -83,13 +101,19 @@ def main() -> None:
     backends = [b for b in args.backends if b != "pyrender" or rb.gl_available()]
     print("seconds per scan, wall (CPU time of the process); the machine may be shared, CPU time is the")
     print("better single-core figure under contention")
-    print(f"{'scan':16s} {'faces':>9s} {'backend':16s} {'render':>14s} {'landmarks':>14s} {'total':>14s}")
+    extra = f" {'with face view':>14s}" if args.compare_face_view else ""
+    print(
+        f"{'scan':16s} {'faces':>9s} {'backend':16s} {'render':>14s} {'landmarks':>14s} {'total':>14s}{extra}"
+    )
     for name, scan in scans:
         for backend in backends:
-            (rw, rc, lw, lc), used = time_scan(scan, backend, args.repeat)
+            t, used = time_scan(scan, backend, args.repeat, lcfgs)
+            rw, rc, lw, lc = t[:4]
             cells = [f"{w:5.2f} ({c:5.2f})" for w, c in ((rw, rc), (lw, lc), (rw + lw, rc + lc))]
+            if args.compare_face_view:
+                cells.append(f"{t[4]:5.2f} ({t[5]:5.2f})")
             print(
-                f"{name:16s} {len(scan.faces):9d} {used:16s} {cells[0]:>14s} {cells[1]:>14s} {cells[2]:>14s}",
+                f"{name:16s} {len(scan.faces):9d} {used:16s} " + " ".join(f"{c:>14s}" for c in cells),
                 flush=True,
             )
 

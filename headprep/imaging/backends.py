@@ -66,12 +66,19 @@ class SceneData:
         self.caster = caster or MeshRaycaster.shared(scan.vertices, scan.faces)
         self.lo = scan.vertices.min(0)
         self.hi = scan.vertices.max(0)
-        self.vertex_normals = welded_vertex_normals(scan.vertices, scan.faces)
+        self._vertex_normals: np.ndarray | None = None
         self.textured = scan.texture is not None and scan.uv is not None
         self.color_source = (
             "texture" if self.textured else ("vertex_colors" if scan.vertex_colors is not None else "none")
         )
         self._mips: list[np.ndarray] = [scan.texture] if self.textured else []
+
+    @property
+    def vertex_normals(self) -> np.ndarray:
+        """Welded vertex normals (V, 3), built on first use (only shading reads them)."""
+        if self._vertex_normals is None:
+            self._vertex_normals = welded_vertex_normals(self.scan.vertices, self.scan.faces)
+        return self._vertex_normals
 
     def mip(self, level: int) -> np.ndarray:
         """Texture pyramid level (0 = full size), built lazily by 2x area averaging."""
@@ -204,10 +211,13 @@ def new_buffers(width: int, height: int) -> ViewBuffers:
     )
 
 
-def _fill(sd: SceneData, K, c2w, width, height, rows, cols, ambient, gl=None, out=None) -> ViewBuffers:
+def _fill(
+    sd: SceneData, K, c2w, width, height, rows, cols, ambient, gl=None, out=None, shaded: bool = True
+) -> ViewBuffers:
     """Cast the pixel-centre rays of pixels (rows, cols) and fill every buffer (shared by
     both backends). ``gl``: (albedo uint8 image, depth image) of a raster pass; ``out``:
-    background-initialised buffers to write into (e.g. views of the stage's arrays)."""
+    background-initialised buffers to write into (e.g. views of the stage's arrays);
+    ``shaded=False``: leave the normal and lit buffers at zero (no vertex normals needed)."""
     _, dirs = pixel_rays(K, c2w, np.stack([cols, rows], axis=1))
     fid, b1, b2, _ = sd.caster.cast_raw(c2w[:3, 3], dirs)
     hit = fid >= 0
@@ -215,14 +225,15 @@ def _fill(sd: SceneData, K, c2w, width, height, rows, cols, ambient, gl=None, ou
     fid, dirs = fid[hit], dirs[hit]
     b1, b2 = b1[hit], b2[hit]
     bary = np.stack([1.0 - b1 - b2, b1, b2], axis=1)
-    n = sd.normals(fid, bary, dirs)
+    n = sd.normals(fid, bary, dirs) if shaded else None
     buf = out if out is not None else new_buffers(width, height)
     npx = width * height
     flat = {k: getattr(buf, k).reshape(npx, -1) for k in ("albedo", "lit", "bary", "normal")}
     face_id, depth, mask = buf.face_id.reshape(npx), buf.depth.reshape(npx), buf.mask.reshape(npx)
     face_id[pix] = fid
     flat["bary"][pix] = bary
-    flat["normal"][pix] = n
+    if shaded:
+        flat["normal"][pix] = n
     # Depth of the exact surface point of each hit (float64; embree's float32 tfar is ~1e-6
     # relative, an EGL depth buffer only ~1e-4): depth, face id and barycentrics agree.
     pts = np.einsum("nk,nkd->nd", bary, sd.scan.vertices[sd.scan.faces[fid]])
@@ -232,6 +243,8 @@ def _fill(sd: SceneData, K, c2w, width, height, rows, cols, ambient, gl=None, ou
         mask[pix] = True
         alb = sd.colors(fid, bary, _footprint(sd, fid, K, z))
         flat["albedo"][pix] = to_uint8(alb)
+        if not shaded:
+            return buf
         lit_px, lit_val = pix, shade(alb, n, c2w, ambient)
     else:
         flat["albedo"][:] = np.asarray(gl[0]).reshape(npx, 3)
@@ -240,6 +253,8 @@ def _fill(sd: SceneData, K, c2w, width, height, rows, cols, ambient, gl=None, ou
         mask[:] = raster > 0
         depth[:] = raster  # the raster depth stays only where the centre ray missed
         depth[pix] = z
+        if not shaded:
+            return buf
         lit_px = np.flatnonzero(mask)
         # Covered pixels whose centre ray missed have a zero normal: ambient only.
         lit_val = shade(
@@ -258,11 +273,20 @@ class EmbreeBackend:
         self.sd = sd
 
     def render(
-        self, K, c2w, width: int, height: int, ambient: float, out: ViewBuffers | None = None
+        self,
+        K,
+        c2w,
+        width: int,
+        height: int,
+        ambient: float,
+        out: ViewBuffers | None = None,
+        shaded: bool = True,
     ) -> ViewBuffers:
         u0, v0, u1, v1 = projected_box(K, c2w, self.sd.lo, self.sd.hi, width, height)
         rows, cols = np.mgrid[v0:v1, u0:u1]
-        return _fill(self.sd, K, c2w, width, height, rows.ravel(), cols.ravel(), ambient, out=out)
+        return _fill(
+            self.sd, K, c2w, width, height, rows.ravel(), cols.ravel(), ambient, out=out, shaded=shaded
+        )
 
     def close(self) -> None:
         pass
@@ -374,7 +398,14 @@ class PyrenderBackend:
         self._flags = pyrender.RenderFlags.FLAT | pyrender.RenderFlags.SKIP_CULL_FACES
 
     def render(
-        self, K, c2w, width: int, height: int, ambient: float, out: ViewBuffers | None = None
+        self,
+        K,
+        c2w,
+        width: int,
+        height: int,
+        ambient: float,
+        out: ViewBuffers | None = None,
+        shaded: bool = True,
     ) -> ViewBuffers:
         r = gl_renderer(width, height)
         cam = self.camera
@@ -397,7 +428,9 @@ class PyrenderBackend:
         color = np.ascontiguousarray(color[..., :3])
         depth = np.ascontiguousarray(depth, dtype=np.float64) / self.scale
         rows, cols = np.nonzero(depth > 0)
-        return _fill(self.sd, K, c2w, width, height, rows, cols, ambient, gl=(color, depth), out=out)
+        return _fill(
+            self.sd, K, c2w, width, height, rows, cols, ambient, gl=(color, depth), out=out, shaded=shaded
+        )
 
     def close(self) -> None:
         self.scene.clear()

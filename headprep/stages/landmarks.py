@@ -15,16 +15,21 @@ iBUG order: 0-16 contour (jaw line), 17-67 inner.
    one (IoU below ``box_agree_iou``) the geometric box is used too. When HOG finds no face
    in any view, dlib's CNN detector is tried (``cnn_fallback``; ``box_source`` 3; ~1.7 s
    a view, so never by default on views HOG handles).
-2. **Contour points** are lifted on each view's silhouette (:mod:`headprep.stages.contour`)
+2. **The face view** (``face_view``, off by default): after that first fusion, one more view is ray cast along
+   the face's front at the inner landmarks' centre (:mod:`headprep.stages.face_view`,
+   named ``face``, appended after the ring's views in every per-view array); the detector
+   searches it only around where the face projects; it weighs ``face_view_weight`` in
+   the fusion and casts no contour vote.
+3. **Contour points** are lifted on each view's silhouette (:mod:`headprep.stages.contour`)
    and fused only from views within ``contour_max_deg`` of the face's front that agree
    (:func:`headprep.stages.lift.fuse_contour`); a contour point no view lifts reliably is
    invalid with a reason (``reason``). The per-view 2D points with the cameras (``K``,
    ``c2w``) are kept for fits that treat the contour as 2D correspondences.
-3. **Weighted fusion** of the inner points: each view's lift weighs
+4. **Weighted fusion** of the inner points: each view's lift weighs
    ``cos(surface angle)^facing_power x cos(face angle)^frontal_power`` (x
    ``geometry_box_weight`` for a box from geometry), robust weighted median, then the
    weighted mean of the inliers.
-4. ``residual2d``: per view, the pixel distance between the predictor's point and the fused
+5. ``residual2d``: per view, the pixel distance between the predictor's point and the fused
    landmark re-projected; on the QA sheet (legend under it).
 
 Detection image: ``image = "auto"`` uses the unlit albedo when the scan has a texture or
@@ -62,7 +67,7 @@ from headprep.imaging import face2d
 from headprep.imaging.qa import CYAN, GREEN, RED, YELLOW, contact_sheet, draw_points, legend
 from headprep.scan import units
 from headprep.scan.load import UNIT_TO_M, Scan
-from headprep.stages import lift, mouth_gap
+from headprep.stages import face_view, lift, mouth_gap
 from headprep.stages.output_io import Png, StageOutput
 
 LOG = logging.getLogger("headprep")
@@ -157,6 +162,19 @@ class Config(StageConfig):
     )
     contour_min_views: int = Field(
         2, ge=1, le=128, description="agreeing near-frontal views for a valid contour point"
+    )
+    face_view: bool = Field(
+        False,
+        description="after the first fusion, ray cast one more view along the face's front and use "
+        "it, weighted (headprep.stages.face_view; off: its points, one dlib pass that dominates "
+        "the fusion, move more with small changes of the scan than the ring's fused ones)",
+    )
+    face_view_weight: float = Field(
+        4.0,
+        ge=0.0,
+        le=1000.0,
+        description="fusion weight factor of the face view (instead of geometry_box_weight: its "
+        "box comes from geometry by design)",
     )
 
 
@@ -347,7 +365,7 @@ def geometry_boxes(rend, points: np.ndarray, det_box: np.ndarray, has_det: np.nd
         return None
     off_u, off_v, w, h = np.median(np.asarray(rel), axis=0)
     out = np.zeros((len(boxes), 4), dtype=np.int64)
-    size_px = rend.rgb_unlit.shape[2]
+    size_px = rend.images.shape[2]
     for v, (c, size) in enumerate(boxes):
         cu, cv = c[0] + off_u * size, c[1] + off_v * size
         box = np.rint([cu - 0.5 * w * size, cv - 0.5 * h * size, cu + 0.5 * w * size, cv + 0.5 * h * size])
@@ -400,7 +418,8 @@ def _predict(images: np.ndarray, boxes: np.ndarray, views, cfg: Config, pts2d: n
 
 
 def _lift_and_fuse(caster, rend, pts2d, has_pts, box_source, cfg, to_units, depth, contour_opts):
-    """Lift every view with points, fuse the inner landmarks (weighted) and the contour."""
+    """Lift every view with points, fuse the inner landmarks (weighted) and the contour
+    (``rend``: a :class:`headprep.stages.face_view.ViewSet`)."""
     cast2d, rim = mouth_gap.bridge(
         pts2d, has_pts, depth, rend.mask, rend.K, cfg.lip_gap_m * to_units, cfg.lip_gap_depth_m * to_units
     )
@@ -420,6 +439,8 @@ def _lift_and_fuse(caster, rend, pts2d, has_pts, box_source, cfg, to_units, dept
     )
     centres = rend.c2w[:, :3, 3]
     box_w = np.where(box_source == GEOMETRY, cfg.geometry_box_weight, 1.0)
+    is_face = np.array([n == face_view.FACE_VIEW for n in rend.view_names])
+    box_w = np.where(is_face, cfg.face_view_weight, box_w)  # its box is from geometry by design
     fuse = lambda w: lift.fuse(  # noqa: E731
         caster,
         lifts,
@@ -441,11 +462,15 @@ def _lift_and_fuse(caster, rend, pts2d, has_pts, box_source, cfg, to_units, dept
     fused = fuse(lift.view_weights(lifts, angles, box_w, cfg.facing_power, cfg.frontal_power))
     if contour_opts is None:
         return lifts, fused, angles
+    # The face view is not a contour view: it sees the outline from within a few degrees
+    # of the ring's front view, so its vote would make two near-frontal lifts "agree"
+    # where only one independent view saw the outline there.
+    ring_angles = np.where(is_face, np.inf, angles)
     fused = lift.fuse_contour(
         lifts,
         caster,
         CONTOUR,
-        angles,
+        ring_angles,
         cfg.contour_max_deg,
         cfg.contour_agree_m * to_units,
         cfg.contour_min_views,
@@ -472,7 +497,9 @@ def run(
             "rerun 'headprep render' for this scan (or use --force)",
         )
     use_lit = cfg.image == "lit" or (cfg.image == "auto" and rend.color_source == "none")
-    images = rend.rgb_lit if use_lit else rend.rgb_unlit
+    ring = rend
+    rend = face_view.ViewSet.of_render(ring, use_lit)  # what is read of the render below
+    images = rend.images
     score, box, pts2d = detect_views(images, rend.mask, cfg)
     has_det = np.isfinite(score)
     box_source = np.where(has_det, DETECTOR, 0).astype(np.int8)
@@ -490,19 +517,32 @@ def run(
             "E611",
             f"scan {scan.scan_id!r}{where}: no face found in any of the {len(rend.view_names)} views tried"
             f"{' (HOG and CNN detectors)' if cfg.cnn_fallback else ''}"
-            f" ({', '.join(rend.view_names)}; up={rend.up}, forward={rend.forward} from "
-            f"{rend.axes_source}, unit={scan.unit})",
+            f" ({', '.join(rend.view_names)}; up={ring.up}, forward={ring.forward} from "
+            f"{ring.axes_source}, unit={scan.unit})",
             "check the scan's up/forward axes and unit in the manifest (or let render probe them), "
             "and that the scan is a head with the face visible",
         )
     caster = MeshRaycaster.shared(scan.vertices, scan.faces)
     choice = find_unit(scan, caster, rend, pts2d, has_det, cfg)
     to_units = 1.0 / choice.m_per_unit
-    depth = rend.depth.astype(np.float64)  # scan units
+    depth = rend.depth  # scan units
     # First pass without the contour: the inner points give the boxes from geometry and
     # the region of the head where the outlines are looked for.
     _, fused, _ = _lift_and_fuse(caster, rend, pts2d, has_det, box_source, cfg, to_units, depth, None)
     inner = fused.points[INNER][fused.valid[INNER]]
+    if cfg.face_view and len(inner) >= 6:
+        more = _with_face_view(scan, caster, ring, rend, fused, has_det, use_lit)
+        if more is not None:
+            rend, images, depth = more, more.images, more.depth
+            # The detector searches the face view only around where the face projects.
+            s, b, p = detect_views(images[-1:], _face_window(rend, inner, box, has_det)[None], cfg)
+            score, box, pts2d = (
+                np.concatenate([score, s]),
+                np.concatenate([box, b]),
+                np.concatenate([pts2d, p]),
+            )
+            has_det = np.isfinite(score)
+            box_source = np.append(box_source, np.int8(DETECTOR if has_det[-1] else 0))
     if cfg.geometry_boxes and len(inner) >= 6:
         geo = geometry_boxes(rend, inner, box, has_det)
         if geo is not None:
@@ -581,6 +621,35 @@ def run(
         declared_unit=choice.declared,
         unit_estimate=choice.estimate,
     )
+
+
+def _face_window(views, inner: np.ndarray, box: np.ndarray, has_det: np.ndarray) -> np.ndarray:
+    """The face view's mask cut to its box from geometry grown by half its size each way
+    (the whole mask when no box can be made)."""
+    mask = views.mask[-1]
+    geo = geometry_boxes(
+        views, inner, np.vstack([box, np.zeros((1, 4), np.int64)]), np.append(has_det, False)
+    )
+    if geo is None:
+        return mask
+    x0, y0, x1, y1 = geo[-1]
+    gx, gy = (x1 - x0) // 2, (y1 - y0) // 2
+    window = np.zeros_like(mask)
+    window[max(y0 - gy, 0) : y1 + gy + 1, max(x0 - gx, 0) : x1 + gx + 1] = True
+    return mask & window
+
+
+def _with_face_view(scan, caster, ring, views, fused, has_det, use_lit):
+    """The views with the face view appended, or None (no face front, no lighting to match,
+    or nothing seen)."""
+    forward = lift.face_forward(fused.points, fused.valid, views.c2w[has_det, :3, 3])
+    if forward is None:
+        return None
+    if use_lit and ring.ambient is None:
+        LOG.info("landmarks %s: no face view (the render entry does not say its lighting)", scan.scan_id)
+        return None
+    target = fused.points[INNER][fused.valid[INNER]].mean(axis=0)
+    return face_view.render_face_view(scan, caster, ring, views, target, forward, use_lit)
 
 
 def _sheet(images, rend, box_source, box, pts2d, fused, score, residual) -> np.ndarray:

@@ -154,6 +154,8 @@ class Output(StageOutput):
     warnings: tuple[str, ...] = ()  # the Scan's load warnings plus this stage's
     compress: bool = False
     keep: tuple[str, ...] = ()  # optional arrays (OPTIONAL) that save() stores
+    ambient: float | None = None  # Config.ambient of the lit images (None: an entry written before
+    #   it was stored; the landmarks stage's face view then cannot match the lit images)
 
     def check(self) -> None:
         if len(self.view_names) != len(self.yaw_deg):
@@ -455,4 +457,5 @@ def run(
         warnings=tuple(warnings),
         compress=cfg.compress,
         keep=tuple(cfg.keep),
+        ambient=float(cfg.ambient),
     )
