@@ -173,8 +173,8 @@ class Config(StageConfig):
         4.0,
         ge=0.0,
         le=1000.0,
-        description="fusion weight factor of the face view (instead of geometry_box_weight: its "
-        "box comes from geometry by design)",
+        description="fusion weight factor of the face view (it replaces geometry_box_weight there, "
+        "whichever box its points came from)",
     )
 
 
