@@ -27,8 +27,9 @@ iBUG order: 0-16 contour (jaw line), 17-67 inner.
    ``c2w``) are kept for fits that treat the contour as 2D correspondences.
 4. **Weighted fusion** of the inner points: each view's lift weighs
    ``cos(surface angle)^facing_power x cos(face angle)^frontal_power`` (x
-   ``geometry_box_weight`` for a box from geometry), robust weighted median, then the
-   weighted mean of the inliers.
+   ``geometry_box_weight`` for a box from geometry, x ``face_view_weight`` for the face
+   view); outliers from the weighted component-wise median are dropped, and the fused point
+   is the inliers' weighted geometric median (``fuse_point = "median"``) or mean.
 5. ``residual2d``: per view, the pixel distance between the predictor's point and the fused
    landmark re-projected; on the QA sheet (legend under it).
 
