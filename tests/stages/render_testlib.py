@@ -26,6 +26,24 @@ def rng0():
     return np.random.default_rng(0)
 
 
+def demo_scan(demo_data, sid):
+    """Demo scan ``sid`` read through its manifest row (unit, texture, axes)."""
+    from headprep.scan.load import read_scan
+    from headprep.scan.manifest import read_manifest
+
+    manifest = read_manifest(demo_data / "manifest.csv")
+    row = next(r for r in manifest.sorted_rows() if r.scan_id == sid)
+    return read_scan(
+        manifest.resolve(row),
+        scan_id=sid,
+        unit=row.unit,
+        texture_path=manifest.resolve(row, "texture"),
+        up=row.up or None,
+        forward=row.forward or None,
+        allowed_root=manifest.root,
+    )
+
+
 def landmark_errors(lmk3d: np.ndarray, truth: np.ndarray) -> tuple[float, float, float]:
     """(median inner error, median jaw error, outer inter-ocular distance of the truth)."""
     err = np.linalg.norm(lmk3d - truth, axis=1)

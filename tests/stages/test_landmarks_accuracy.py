@@ -6,7 +6,7 @@ import copy
 import numpy as np
 import pytest
 import trimesh
-from render_testlib import landmark_errors, rng0
+from render_testlib import demo_scan, landmark_errors, rng0
 
 from headprep.demo.synthetic_head import astronaut_head
 from headprep.errors import StageError
@@ -169,29 +169,13 @@ def test_render_of_another_scan_is_refused(head, head_render):
     assert exc.value.code == "E613"
 
 
-def _demo_scan(demo_data, sid):
-    from headprep.scan.manifest import read_manifest
-
-    manifest = read_manifest(demo_data / "manifest.csv")
-    row = next(r for r in manifest.sorted_rows() if r.scan_id == sid)
-    return read_scan(
-        manifest.resolve(row),
-        scan_id=sid,
-        unit=row.unit,
-        texture_path=manifest.resolve(row, "texture"),
-        up=row.up or None,
-        forward=row.forward or None,
-        allowed_root=manifest.root,
-    )
-
-
 @pytest.mark.slow  # the CNN detector: ~1.7 s a view
 def test_cnn_fallback_where_hog_finds_nothing(demo_data):
     """With HOG made blind (a score threshold no face reaches), the CNN detector finds the
     faces and the landmarks stay within the demo bar; without the fallback it is E611."""
     from headprep.artifacts import load_npz
 
-    scan = _demo_scan(demo_data, "demo000")
+    scan = demo_scan(demo_data, "demo000")
     truth = load_npz(demo_data / "ground_truth" / "demo000.npz")["landmarks3d"]
     r = render.run(render.Config(), {}, scan, rng=rng0())
     blind = landmarks.Config(score_threshold=50.0)

@@ -4,28 +4,15 @@
 import dataclasses
 
 import numpy as np
-from render_testlib import landmark_errors, rng0
+from render_testlib import demo_scan, landmark_errors, rng0
 
 from headprep.artifacts import load_npz
 from headprep.geometry.cameras import project
-from headprep.scan.load import read_scan
-from headprep.scan.manifest import read_manifest
 from headprep.stages import face_view, landmarks, lift, render
 
 
 def _scan(demo_data, sid):
-    manifest = read_manifest(demo_data / "manifest.csv")
-    row = next(r for r in manifest.sorted_rows() if r.scan_id == sid)
-    scan = read_scan(
-        manifest.resolve(row),
-        scan_id=sid,
-        unit=row.unit,
-        texture_path=manifest.resolve(row, "texture"),
-        up=row.up or None,
-        forward=row.forward or None,
-        allowed_root=manifest.root,
-    )
-    return scan, load_npz(demo_data / "ground_truth" / f"{sid}.npz")["landmarks3d"]
+    return demo_scan(demo_data, sid), load_npz(demo_data / "ground_truth" / f"{sid}.npz")["landmarks3d"]
 
 
 def test_face_view_looks_along_the_true_front_and_carries_the_fusion(demo_data):
