@@ -203,6 +203,7 @@ FLOOR = (
     "dlib detect",
     "dlib 68 predictor",
     "fit LM solver",
+    "igl winding tree build",
     "igl fast_winding_number (occupancy)",
     "igl AABB build",
     "igl AABB squared_distance",
@@ -225,7 +226,7 @@ def install(probe: Probe) -> None:
     from headprep import cache as cache_mod
     from headprep.fit import pipeline as fit_pipeline
     from headprep.fit import qa as fit_qa
-    from headprep.geometry import raycast
+    from headprep.geometry import raycast, winding
     from headprep.imaging import backends as rb
     from headprep.imaging import face2d
     from headprep.imaging import qa as qa_images
@@ -247,13 +248,15 @@ def install(probe: Probe) -> None:
     rb.SceneData = P("prim", "render setup (SceneData + backend)", rb.SceneData)
     rb.make_backend = P("prim", "render setup (SceneData + backend)", rb.make_backend)
     qa_q = sample.Config().qa_slice_size ** 2
-    igl.fast_winding_number = P(
+    # the sample stage's winding numbers go through one libigl FastWindingNumberBVH per scan
+    winding.WindingTree.__init__ = P("prim", "igl winding tree build", winding.WindingTree.__init__)
+    winding.WindingTree.__call__ = P(
         "prim",
         "",
-        igl.fast_winding_number,
+        winding.WindingTree.__call__,
         name_of=lambda a: (
             "igl fast_winding_number (QA slice)"
-            if len(a[2]) == qa_q
+            if len(a[1]) == qa_q
             else "igl fast_winding_number (occupancy)"
         ),
     )
@@ -297,7 +300,7 @@ def install(probe: Probe) -> None:
     runner._flame = P("part", "get FLAME model (memoised)", runner._flame)
     cache_mod.Cache.lookup = P("part", "cache lookup", cache_mod.Cache.lookup)
     cache_mod.Cache.write = P("part", "cache write (save + meta + fsync + rename)", cache_mod.Cache.write)
-    cache_mod._fsync_dir = P("part", "fsync of the entry's files", cache_mod._fsync_dir)
+    cache_mod._fsync_tree = P("part", "fsync of the entry's files", cache_mod._fsync_tree)
     specs = {}
     orig_get_spec = runner.get_spec
 
@@ -319,8 +322,8 @@ def install(probe: Probe) -> None:
     orig_tiles = landmarks._tiles
     landmarks._tiles = P("part", "QA image build", lambda *a: list(orig_tiles(*a)))
     landmarks.contact_sheet = P("part", "QA image build", landmarks.contact_sheet)
-    landmarks.write_png = P("part", "QA PNG encode + write", landmarks.write_png)
-    landmarks.read_png = P("part", "QA PNG decode (on load)", landmarks.read_png)
+    output_io.write_png = P("part", "QA PNG encode + write", output_io.write_png)  # Png sidecars
+    output_io.read_png = P("part", "QA PNG decode (on load)", output_io.read_png)
     qa_images.write_png = P("part", "QA PNG encode + write", qa_images.write_png)
     sample.qa_sample_image = P("part", "QA image build", sample.qa_sample_image)
     fit_qa.render_qa = P("part", "QA image build", fit_qa.render_qa)

@@ -35,3 +35,14 @@ class FlameConfig(StageConfig):
     def resolved_dir(self) -> Path | None:
         d = self.dir or os.environ.get("HEADPREP_FLAME_DIR")
         return Path(d) if d else None
+
+
+def standin_notice(cfg: FlameConfig, name: str | None = None) -> str:
+    """The one line that says the seeded stand-in is in use and how to use the real files."""
+    name = name or f"standin-seed{cfg.standin_seed}"
+    files = ", ".join(f for f in (cfg.model_file, cfg.embedding_file, cfg.masks_file) if f)
+    return (
+        f"note: FLAME is the seeded stand-in model {name!r}, not the real FLAME (fits are for tests and "
+        f'the demo only); for the real model set flame.source = "files" and flame.dir (or '
+        f"HEADPREP_FLAME_DIR) to a folder with {files} (README, 'FLAME files')"
+    )

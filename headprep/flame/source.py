@@ -30,7 +30,7 @@ from pathlib import Path
 
 from headprep.artifacts import canonical_json
 from headprep.errors import FlameFileError
-from headprep.flame.config import FlameConfig
+from headprep.flame.config import FlameConfig, standin_notice  # noqa: F401  (re-exported)
 from headprep.flame.loader import (
     DIR_HINT,
     LOADER_VERSION,
@@ -120,17 +120,6 @@ def flame_info(cfg: FlameConfig, model: FlameModel | None = None) -> dict[str, s
     """
     model = model if model is not None else get_flame(cfg)
     return {"source": cfg.source, "name": model.name}
-
-
-def standin_notice(cfg: FlameConfig, name: str | None = None) -> str:
-    """The one line that says the seeded stand-in is in use and how to use the real files."""
-    name = name or f"standin-seed{cfg.standin_seed}"
-    files = ", ".join(f for f in (cfg.model_file, cfg.embedding_file, cfg.masks_file) if f)
-    return (
-        f"note: FLAME is the seeded stand-in model {name!r}, not the real FLAME (fits are for tests and "
-        f'the demo only); for the real model set flame.source = "files" and flame.dir (or '
-        f"HEADPREP_FLAME_DIR) to a folder with {files} (README, 'FLAME files')"
-    )
 
 
 def flame_files_hash(cfg: FlameConfig) -> str:

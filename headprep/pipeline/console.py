@@ -40,9 +40,9 @@ def note(text: str, style: str = "yellow") -> None:
 
 
 def flame_note(flame_cfg, name: str | None = None) -> None:
-    """The stand-in notice (:func:`headprep.flame.source.standin_notice`) when ``flame_cfg``
+    """The stand-in notice (:func:`headprep.flame.config.standin_notice`) when ``flame_cfg``
     selects the stand-in; nothing for the real files."""
     if getattr(flame_cfg, "source", None) == "standin":
-        from headprep.flame.source import standin_notice
+        from headprep.flame.config import standin_notice  # (no torch: the coordinator prints it)
 
         note(standin_notice(flame_cfg, name))

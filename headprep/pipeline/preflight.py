@@ -24,10 +24,11 @@ coded error with the next step:
 4b. **pymeshlab** (E644): when ``clean`` runs (``clean.enabled``), the package is found
    (``importlib.util.find_spec``; the coordinator does not import it).
 
-Then the checks of the environment the stages run in (:func:`check_environment`), sent as
-one task through the run's executor, so they run where the scans will (a pool worker, a
-Ray node) and the coordinator stays free of torch, dlib and OpenGL; the worker keeps what
-it loaded for its first scan:
+Then the checks of the environment the stages run in (:func:`check_environment`), sent
+through the run's executor, so they run where the scans will (a pool worker, a Ray node) and
+the coordinator stays free of torch, dlib and OpenGL; a local pool gets one copy per worker
+the run will use (:func:`warm_workers`), so its workers load side by side, and each keeps
+what it loaded for its first scan:
 
 5. **FLAME** (E501-E503): when a requested stage uses FLAME (``SPEC.needs_flame``), the
    model the config selects is loaded (real files: the safe loader; stand-in: built), so
@@ -42,8 +43,8 @@ The checks do not depend on what is cached (except 3 and 4), so they always run.
 on the 6-scan demo (``pipelines/demo.toml``, all five stages, 2-core dev machine shared
 with benchmarks): 1.7 s in-process (``--workers 1``: nearly all of it importing torch and
 building the stand-in model, which the run then reuses), 2.3 s with ``--workers 2`` (the
-first pool worker's start-up, which the run would pay anyway, and the same loading, kept
-for its first scan); the coordinator then still holds no torch, dlib or OpenGL. Warm
+pool workers' start-up, which the run would pay anyway, and the same loading, kept for
+their first scans); the coordinator then still holds no torch, dlib or OpenGL. Warm
 (everything loaded), the checks take under 0.01 s.
 """
 
@@ -134,21 +135,37 @@ def preflight(
         cfg.model_dump_json(), tuple(stages), any(getattr(sp, "needs_flame", False) for sp in specs)
     )
     if task.needs_flame or "landmarks" in stages or ("render" in stages and cfg.render.backend == "pyrender"):
-        got = (
-            check_environment(task) if executor is None else list(executor.map(check_environment, [task]))[0]
+        copies = warm_workers(executor, len(rows))
+        results = (
+            [check_environment(task)]
+            if executor is None
+            else list(executor.map(check_environment, [task] * copies))
         )
-        if isinstance(got, Died) or got is None:
-            raise HeadprepError(
-                "E698",
-                f"the worker checking FLAME / OpenGL / dlib died: {getattr(got, 'message', got)}",
-                "rerun with --workers 1 -V to see which check fails",
-            )
-        if got["error"]:
-            raise HeadprepError(**got["error"])
-        res.flame = got["flame"]
+        for got in results:
+            if isinstance(got, Died) or got is None:
+                raise HeadprepError(
+                    "E698",
+                    f"the worker checking FLAME / OpenGL / dlib died: {getattr(got, 'message', got)}",
+                    "rerun with --workers 1 -V to see which check fails",
+                )
+            if got["error"]:
+                raise HeadprepError(**got["error"])
+        res.flame = results[0]["flame"]
     res.seconds = time.perf_counter() - t0
     LOG.info("preflight: %.2f s for %d scans, stages %s", res.seconds, len(rows), ", ".join(stages))
     return res
+
+
+def warm_workers(executor, n_rows: int) -> int:
+    """How many copies of the environment check go to ``executor``: one per pool worker the
+    run will use (``min(workers, rows, CPUs)``), so that every worker loads torch, FLAME,
+    OpenGL and dlib at once, during the preflight, instead of the second and later ones
+    starting only when the scans are handed out (on 2 cores that was a whole worker's
+    start-up, ~4 s, on one core while the other idled). In-process and Ray: one."""
+    workers = getattr(executor, "workers", None)
+    if not isinstance(workers, int) or getattr(executor, "name", "") != "local":
+        return 1
+    return max(1, min(workers, n_rows, os.cpu_count() or 1))
 
 
 def _check_pymeshlab() -> None:

@@ -64,7 +64,7 @@ def _flame_notice(cfg, scans: list[ScanInfo]) -> str:
     names = sorted({s.flame.get("name") for s in scans if s.flame and s.flame.get("source") == "standin"})
     if cfg.flame.source != "standin" and not names:
         return ""
-    from headprep.flame.source import standin_notice
+    from headprep.flame.config import standin_notice
 
     name = ", ".join(str(n) for n in names) or f"standin-seed{cfg.flame.standin_seed}"
     text = standin_notice(cfg.flame, name).removeprefix("note: ")

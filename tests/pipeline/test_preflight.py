@@ -225,3 +225,53 @@ def test_environment_checks_run_in_a_worker_and_the_coordinator_stays_light(data
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
     assert out.returncode == 0, out.stderr
     assert out.stdout.split("\n")[-2] == "standin-seed0 []", out.stdout
+
+
+def test_the_environment_check_warms_every_pool_worker_the_run_will_use(data, tmp_path):
+    """One copy of the check per worker the run will use (``min(workers, rows, CPUs)``), so
+    the workers load torch / FLAME / dlib side by side during the preflight; never more
+    workers than rows, one for the in-process executor."""
+    code = (
+        "import os, sys\n"
+        "from headprep.pipeline.config import load_config\n"
+        "from headprep.pipeline.executors import LocalPool, InProcess\n"
+        "from headprep.scan.manifest import read_manifest\n"
+        "from headprep.pipeline.preflight import preflight, warm_workers\n"
+        "from headprep.pipeline.runner import select_rows\n"
+        f"m = read_manifest({str(data / 'manifest.csv')!r})\n"
+        "rows = select_rows(m)\n"
+        "for n_rows in (1, 2):\n"
+        "    with LocalPool(3) as pool:\n"
+        "        res = preflight(load_config(None), m, rows[:n_rows], ['fit-flame'],\n"
+        f"                        {str(tmp_path / 'cache')!r}, executor=pool)\n"
+        "        print(n_rows, len(pool._idle), res.flame['name'])\n"
+        "print('cpu', os.cpu_count(), warm_workers(InProcess(), 5), warm_workers(None, 5))\n"
+    )
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
+    assert out.returncode == 0, out.stderr
+    lines = out.stdout.strip().split("\n")[-3:]
+    cpus = int(lines[2].split()[1])
+    assert lines[0] == "1 1 standin-seed0"
+    assert lines[1] == f"2 {min(2, cpus)} standin-seed0"
+    assert lines[2].split()[2:] == ["1", "1"]
+
+
+def test_a_pool_run_keeps_torch_and_dlib_out_of_the_coordinator(data, tmp_path):
+    """The whole ``headprep run --workers 2`` through a FLAME stage: the coordinator prints the
+    stand-in notice and the summaries without importing torch, dlib, igl or pyrender (the
+    notice once pulled torch in through ``flame.source``: 2-3 s of CPU and ~180 MiB in the
+    main process, competing with the workers for the cores)."""
+    code = (
+        "import sys, atexit\n"
+        "atexit.register(lambda: print('HEAVY', sorted(m for m in ('torch', 'dlib', 'igl', 'pyrender',"
+        " 'trimesh') if m in sys.modules)))\n"
+        "from headprep.cli import main\n"
+        f"sys.argv = ['headprep', 'run', '--manifest', {str(data / 'manifest.csv')!r}, '--cache',"
+        f" {str(tmp_path / 'cache')!r}, '--until', 'fit-flame', '--workers', '2', '--keep-going']\n"
+        "main()\n"
+    )
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYOPENGL_PLATFORM": "osmesa"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=600)
+    assert "standin-seed0" in out.stderr, out.stderr[-2000:]  # the notice was printed
+    assert "HEAVY []" in out.stdout, out.stdout[-2000:] + out.stderr[-2000:]
