@@ -42,6 +42,10 @@ THREAD_VARS = (
     "MKL_NUM_THREADS",
     "NUMEXPR_NUM_THREADS",
     "IGL_NUM_THREADS",  # libigl reads it once, at its first parallel call
+    # Mesa's llvmpipe (pyrender on OSMesa) starts one rasteriser thread per CPU (up to 16) when
+    # its context is made: 16 workers on a 64-core node would run 256 of them. The pixels do
+    # not depend on it (demo render: same bytes with 0, 1, 3, 8 and the default); the threads do.
+    "LP_NUM_THREADS",
 )
 TASK_THREADS = 1  # threads of every library inside a task, whatever the executor
 
