@@ -2,6 +2,8 @@
 
 Read by :mod:`headprep.flame.source` (``get_flame(cfg)``); part of the pipeline and training
 configs (:class:`headprep.pipeline.config.PipelineConfig`, ``headprep.train.run_config``).
+:func:`standin_notice` (the stand-in line every command prints) lives here, not in
+``flame.source``: a run's coordinator prints it and must not import torch.
 """
 
 from __future__ import annotations
