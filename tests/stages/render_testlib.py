@@ -27,21 +27,14 @@ def rng0():
 
 
 def demo_scan(demo_data, sid):
-    """Demo scan ``sid`` read through its manifest row (unit, texture, axes)."""
-    from headprep.scan.load import read_scan
+    """Demo scan ``sid`` read through its manifest row (unit, texture, axes), the way the
+    pipeline's runner reads a row."""
+    from headprep.pipeline.runner import _load_row
     from headprep.scan.manifest import read_manifest
 
     manifest = read_manifest(demo_data / "manifest.csv")
     row = next(r for r in manifest.sorted_rows() if r.scan_id == sid)
-    return read_scan(
-        manifest.resolve(row),
-        scan_id=sid,
-        unit=row.unit,
-        texture_path=manifest.resolve(row, "texture"),
-        up=row.up or None,
-        forward=row.forward or None,
-        allowed_root=manifest.root,
-    )
+    return _load_row(row, manifest.root)
 
 
 def landmark_errors(lmk3d: np.ndarray, truth: np.ndarray) -> tuple[float, float, float]:
